@@ -1,0 +1,1 @@
+"""ppg-viz's app: the command line, and the observers that show a run."""

@@ -1,0 +1,82 @@
+"""Training throughput against raw simulator stepping, measured side by side in one run.
+
+    python bench/throughput.py --env AntBulletEnv-v0 --epochs 3
+
+Prints steps/s of (1) random actions in one env in this process, (2) our training at the
+paper's settings with one env, (3) with the default number of envs and workers, and the
+ratios of (2) and (3) to (1). Raw stepping is measured between the training runs too and
+averaged, since these machines are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import tempfile
+import time
+from pathlib import Path
+
+from ppg_core.config import TrainConfig
+from ppg_core.envs import make_env, quiet_native_output
+from ppg_core.trainer import Trainer
+
+
+def raw_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
+    env = make_env(env_id, 1000)
+    with quiet_native_output():
+        env.reset(seed=seed)
+    env.action_space.seed(seed)
+    started = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    elapsed = time.perf_counter() - started
+    env.close()
+    return steps / elapsed
+
+
+def training_steps_per_second(config: TrainConfig) -> float:
+    """Env steps per wall second over whole epochs (roll-out, policy iterations, value fit)."""
+    with tempfile.TemporaryDirectory() as folder:
+        trainer = Trainer(config, run_dir=Path(folder) / "run")
+        trainer.run()
+        with open(Path(folder) / "run" / "timing.csv") as handle:
+            rows = list(csv.DictReader(handle))
+    # Skip the first epoch: it includes starting the worker processes.
+    measured = rows[1:] if len(rows) > 1 else rows
+    seconds = sum(float(row["EpochSecs"]) for row in measured)
+    return len(measured) * config.steps_per_epoch / seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", default="AntBulletEnv-v0")
+    parser.add_argument("--algo", default="ppg")
+    parser.add_argument("--epochs", type=int, default=4)
+    parser.add_argument("--raw-steps", type=int, default=6000)
+    args = parser.parse_args()
+
+    raws = [raw_steps_per_second(args.env, args.raw_steps)]
+    single = training_steps_per_second(TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, num_envs=1))
+    raws.append(raw_steps_per_second(args.env, args.raw_steps))
+    default = TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs)
+    vectorised = training_steps_per_second(default)
+    raws.append(raw_steps_per_second(args.env, args.raw_steps))
+    raw = sum(raws) / len(raws)
+
+    print(
+        f"env {args.env}, algo {args.algo}, {args.epochs} epochs of {default.steps_per_epoch} steps (first one skipped)"
+    )
+    print(
+        f"raw random-action stepping, 1 env, 1 process : {raw:8.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in raws)})"
+    )
+    print(f"training, 1 env in-process                   : {single:8.0f} steps/s  ratio {single / raw:.2f}")
+    print(
+        f"training, {default.num_envs} envs on {default.workers} workers (default)     : {vectorised:8.0f} steps/s  "
+        f"ratio {vectorised / raw:.2f}"
+    )
+
+
+if __name__ == "__main__":
+    main()

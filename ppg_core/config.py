@@ -1,0 +1,220 @@
+"""The one frozen configuration of a training run, documented field by field.
+
+Defaults are the paper's (Algorithm 1 and Section "Algorithms and Settings"); where the
+paper is silent, Spinning Up's PyTorch PPO/VPG decides, as the paper says its code follows
+Spinning Up. The app parses this with tyro; the core never parses anything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ppg_core.objectives import ALGORITHMS, Algorithm
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run; the message names the problem and the fix."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Train VPG, PPO or PPG (Byun, Kim and Wang, AAAI 2021) on a gymnasium env."""
+
+    env: str = "AntBulletEnv-v0"
+    """Gymnasium env id with a Box action space, e.g. AntBulletEnv-v0, HopperBulletEnv-v0, Ant-v5, Hopper-v5."""
+
+    algo: Algorithm = "ppg"
+    """Objective: ppg (clipped in the advantage-policy plane), ppo (clipped ratio), vpg (one step), ppg-nclip (PPG without clipping: VPG with many steps)."""
+
+    seed: int = 10000
+    """Seed of networks, action noise and envs. The paper's seeds are 10000 ... 10009."""
+
+    epochs: int | None = None
+    """Number of epochs (roll-out + update). Default: total-steps / steps-per-epoch. Give this or total-steps, not both."""
+
+    total_steps: int | None = None
+    """Environment steps to train for. Default: the paper's budget, 4M for Bullet envs, 20M for MuJoCo, 1M otherwise."""
+
+    steps_per_epoch: int = 4000
+    """Roll-out size N per epoch, over all envs together (must divide by num-envs)."""
+
+    num_envs: int = 4
+    """Envs stepped in parallel; each collects steps-per-epoch / num-envs steps per epoch and has its own seed. Results depend on this, not on num-workers."""
+
+    num_workers: int | None = None
+    """Processes that step the envs. Default: min(num-envs, usable CPU cores). 1 steps them in this process."""
+
+    max_episode_steps: int = 1000
+    """Time limit per episode; a cut there is a truncation and bootstraps with V (Spinning Up's max_ep_len)."""
+
+    gamma: float = 0.99
+    """Discount factor, in (0, 1]."""
+
+    gae_lambda: float = 0.97
+    """GAE lambda, in [0, 1]."""
+
+    max_iterations: int | None = None
+    """Policy iterations (gradient steps) per epoch, n in Algorithm 1. Default: 80 for ppo/ppg/ppg-nclip, 1 for vpg."""
+
+    value_iterations: int = 80
+    """Full-batch value-function steps per epoch; always all of them, also after an early stop."""
+
+    pi_lr: float = 3e-4
+    """Adam learning rate of the policy (full batch)."""
+
+    vf_lr: float = 1e-3
+    """Adam learning rate of the value function (full batch)."""
+
+    upper: float = 0.2
+    """PPG's upper clip bound u_b > 0: samples with A >= 0 and d > u_b get zero gradient."""
+
+    lower: float = -0.2
+    """PPG's lower clip bound l_b < 0: samples with A < 0 and d < l_b get zero gradient."""
+
+    clip_ratio: float = 0.2
+    """PPO's epsilon in (0, 1): the ratio is clipped to [1 - eps, 1 + eps]."""
+
+    target_kl: float | None = 0.015
+    """Early stop: before each policy step, stop if mean(-d) (k1, Spinning Up's approx_kl) exceeds this (ppo, ppg, ppg-nclip; never vpg). The paper's D_MC^Target; no factor on top. None: never stop early."""
+
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of both the policy-mean and the value MLPs (tanh)."""
+
+    log_std_init: float = -0.5
+    """Initial state-independent log std of the policy (std 0.607, entropy 0.919 per dimension)."""
+
+    checkpoint_every: int = 10
+    """Keep a numbered checkpoint every this many epochs; the latest epoch is always kept as last.pt."""
+
+    out: Path | None = None
+    """Run folder. Default: a new folder runs/<env>_<algo>_s<seed>_<time>. Must be new or empty unless resuming."""
+
+    resume: Path | None = None
+    """Continue the run in this folder from its last checkpoint, appending to its files."""
+
+    torch_threads: int | None = None
+    """Threads torch uses for the updates. Default: usable CPU cores."""
+
+    # ---- derived values (never written at run time) -----------------------------------
+
+    @property
+    def policy_iterations(self) -> int:
+        """n of Algorithm 1: 1 for VPG, 80 otherwise, unless set."""
+        if self.max_iterations is not None:
+            return self.max_iterations
+        return 1 if self.algo == "vpg" else 80
+
+    @property
+    def uses_early_stop(self) -> bool:
+        """Algorithm 1, line 10: the KL early stop applies to everything but VPG."""
+        return self.algo != "vpg" and self.target_kl is not None
+
+    @property
+    def steps_per_env(self) -> int:
+        return self.steps_per_epoch // self.num_envs
+
+    @property
+    def workers(self) -> int:
+        return self.num_workers if self.num_workers is not None else min(self.num_envs, usable_cores())
+
+    def total_epochs(self, default_total_steps: int) -> int:
+        """Epochs to run: ``epochs`` if set, else ``ceil(total_steps / steps_per_epoch)``."""
+        if self.epochs is not None:
+            return self.epochs
+        total = self.total_steps if self.total_steps is not None else default_total_steps
+        return math.ceil(total / self.steps_per_epoch)
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first problem and its fix."""
+        problems = [
+            (self.algo not in ALGORITHMS, f"--algo {self.algo!r} is unknown: choose one of {', '.join(ALGORITHMS)}"),
+            (self.steps_per_epoch <= 0, f"--steps-per-epoch must be positive, got {self.steps_per_epoch}"),
+            (self.num_envs <= 0, f"--num-envs must be positive, got {self.num_envs}"),
+            (
+                self.num_workers is not None and self.num_workers <= 0,
+                f"--num-workers must be positive, got {self.num_workers}",
+            ),
+            (self.epochs is not None and self.epochs <= 0, f"--epochs must be positive, got {self.epochs}"),
+            (
+                self.total_steps is not None and self.total_steps <= 0,
+                f"--total-steps must be positive, got {self.total_steps}",
+            ),
+            (
+                self.epochs is not None and self.total_steps is not None,
+                "give --epochs or --total-steps, not both",
+            ),
+            (
+                self.steps_per_epoch > 0 and self.num_envs > 0 and self.steps_per_epoch % self.num_envs != 0,
+                f"--steps-per-epoch {self.steps_per_epoch} does not divide by --num-envs {self.num_envs}: pick values so that it does",
+            ),
+            (self.max_episode_steps <= 0, f"--max-episode-steps must be positive, got {self.max_episode_steps}"),
+            (not 0 < self.gamma <= 1, f"--gamma must be in (0, 1], got {self.gamma}"),
+            (not 0 <= self.gae_lambda <= 1, f"--gae-lambda must be in [0, 1], got {self.gae_lambda}"),
+            (
+                self.max_iterations is not None and self.max_iterations <= 0,
+                f"--max-iterations must be positive, got {self.max_iterations}",
+            ),
+            (self.value_iterations < 0, f"--value-iterations must be >= 0, got {self.value_iterations}"),
+            (not math.isfinite(self.pi_lr) or self.pi_lr <= 0, f"--pi-lr must be a positive number, got {self.pi_lr}"),
+            (not math.isfinite(self.vf_lr) or self.vf_lr <= 0, f"--vf-lr must be a positive number, got {self.vf_lr}"),
+            (
+                not self.upper > 0,
+                f"--upper (u_b) must be > 0, got {self.upper}: PPG clips A >= 0 samples above a positive bound",
+            ),
+            (
+                not self.lower < 0,
+                f"--lower (l_b) must be < 0, got {self.lower}: PPG clips A < 0 samples below a negative bound",
+            ),
+            (not 0 < self.clip_ratio < 1, f"--clip-ratio must be in (0, 1), got {self.clip_ratio}"),
+            (
+                self.target_kl is not None and not self.target_kl > 0,
+                f"--target-kl must be > 0, got {self.target_kl} (pass --target-kl None to never stop early)",
+            ),
+            (any(size <= 0 for size in self.hidden_sizes), f"--hidden-sizes must be positive, got {self.hidden_sizes}"),
+            (self.checkpoint_every <= 0, f"--checkpoint-every must be positive, got {self.checkpoint_every}"),
+            (
+                self.torch_threads is not None and self.torch_threads <= 0,
+                f"--torch-threads must be positive, got {self.torch_threads}",
+            ),
+        ]
+        for failed, message in problems:
+            if failed:
+                raise ConfigError(message)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: paths as strings, tuples as lists."""
+        data = dataclasses.asdict(self)
+        for key, value in data.items():
+            if isinstance(value, Path):
+                data[key] = str(value)
+            elif isinstance(value, tuple):
+                data[key] = list(value)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a file of another version)."""
+        names = {field.name for field in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ConfigError(f"config has unknown fields {sorted(unknown)}: it was written by another ppg-viz version")
+        values = dict(data)
+        for key in ("out", "resume"):
+            if values.get(key) is not None:
+                values[key] = Path(values[key])
+        if "hidden_sizes" in values:
+            values["hidden_sizes"] = tuple(values["hidden_sizes"])
+        return cls(**values)
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (respects affinity and container limits)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)

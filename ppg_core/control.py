@@ -1,0 +1,201 @@
+"""Steering a run from another thread: pause, resume, step, and new settings.
+
+Control goes one way: the app writes here; the trainer reads only at its boundaries
+(between policy iterations, and between epochs) and records every change it applies.
+New settings take effect from the next epoch on, never mid-epoch, so that every epoch is
+one coherent application of Algorithm 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+from typing import Literal
+
+from ppg_core.records import Settings
+
+Boundary = Literal["iteration", "epoch"]
+
+
+class ControlError(ValueError):
+    """A setting that cannot be applied; nothing was changed."""
+
+
+def validate_settings(settings: Settings) -> None:
+    """Raise :class:`ControlError` for a bound of the wrong sign, a target KL <= 0, ..."""
+    checks = [
+        (
+            not (math.isfinite(settings.upper) and settings.upper > 0),
+            f"upper bound u_b must be > 0, got {settings.upper}",
+        ),
+        (
+            not (math.isfinite(settings.lower) and settings.lower < 0),
+            f"lower bound l_b must be < 0, got {settings.lower}",
+        ),
+        (not 0 < settings.clip_ratio < 1, f"clip ratio must be in (0, 1), got {settings.clip_ratio}"),
+        (
+            settings.target_kl is not None and not (math.isfinite(settings.target_kl) and settings.target_kl > 0),
+            f"target KL must be > 0 (or none), got {settings.target_kl}",
+        ),
+        (settings.max_iterations <= 0, f"max iterations must be >= 1, got {settings.max_iterations}"),
+        (
+            not (math.isfinite(settings.pi_lr) and 0 < settings.pi_lr <= 1),
+            f"policy learning rate must be in (0, 1], got {settings.pi_lr}",
+        ),
+    ]
+    for failed, message in checks:
+        if failed:
+            raise ControlError(message)
+
+
+class Control:
+    """Thread-safe switches a person flips while the trainer runs.
+
+    - :meth:`pause` stops the trainer at its next boundary (between policy iterations, or
+      before the next roll-out); :meth:`resume` lets it go on.
+    - :meth:`step_iteration` and :meth:`step_epoch`, while paused, run one policy iteration
+      or up to the next epoch boundary, then pause again.
+    - :meth:`update` queues new settings; the trainer applies them before the next epoch.
+    - :meth:`stop` ends the run cleanly at the next boundary (the last epoch is kept).
+    """
+
+    def __init__(self, *, paused: bool = False) -> None:
+        self._condition = threading.Condition()
+        self._paused = paused
+        self._stop = False
+        self._grant: Boundary | None = None
+        self._epoch_passes = 0
+        self._waiting_at: Boundary | None = None
+        self._pending: dict[str, float | int | None] = {}
+        self._current: Settings | None = None
+
+    # ---- the app's side ------------------------------------------------------------------
+
+    def pause(self) -> None:
+        with self._condition:
+            self._paused = True
+            self._grant = None
+
+    def resume(self) -> None:
+        with self._condition:
+            self._paused = False
+            self._grant = None
+            self._condition.notify_all()
+
+    def step_iteration(self) -> None:
+        """While paused, run one policy iteration (or the next roll-out if at an epoch boundary)."""
+        with self._condition:
+            self._paused = True
+            self._grant = "iteration"
+            self._condition.notify_all()
+
+    def step_epoch(self) -> None:
+        """While paused, run to the next epoch boundary."""
+        with self._condition:
+            self._paused = True
+            self._grant = "epoch"
+            # Waiting before a roll-out: run that whole epoch. Mid-epoch: run to its end.
+            self._epoch_passes = 1 if self._waiting_at == "epoch" else 0
+            self._condition.notify_all()
+
+    def stop(self) -> None:
+        with self._condition:
+            self._stop = True
+            self._condition.notify_all()
+
+    def update(
+        self,
+        *,
+        upper: float | None = None,
+        lower: float | None = None,
+        clip_ratio: float | None = None,
+        target_kl: float | Literal["keep"] | None = "keep",
+        max_iterations: int | None = None,
+        pi_lr: float | None = None,
+    ) -> Settings:
+        """Queue new settings for the next epoch; returns what will apply.
+
+        Raises:
+            ControlError: a value out of range; nothing is queued then.
+        """
+        with self._condition:
+            changes: dict[str, float | int | None] = dict(self._pending)
+            for name, value in (
+                ("upper", upper),
+                ("lower", lower),
+                ("clip_ratio", clip_ratio),
+                ("max_iterations", max_iterations),
+                ("pi_lr", pi_lr),
+            ):
+                if value is not None:
+                    changes[name] = value
+            if target_kl != "keep":
+                changes["target_kl"] = target_kl
+            if self._current is None:
+                raise ControlError("the run has not started yet: try again once it has")
+            candidate = dataclasses.replace(self._current, **changes)  # type: ignore[arg-type]
+            validate_settings(candidate)
+            self._pending = changes
+            return candidate
+
+    @property
+    def paused(self) -> bool:
+        with self._condition:
+            return self._paused
+
+    @property
+    def stop_requested(self) -> bool:
+        with self._condition:
+            return self._stop
+
+    @property
+    def settings(self) -> Settings | None:
+        """The settings in force (None before the run starts)."""
+        with self._condition:
+            return self._current
+
+    # ---- the trainer's side --------------------------------------------------------------
+
+    def attach(self, settings: Settings) -> None:
+        with self._condition:
+            self._current = settings
+
+    def take_settings(self, current: Settings) -> Settings | None:
+        """The new settings to apply at this epoch boundary, or None if nothing changed."""
+        with self._condition:
+            if not self._pending:
+                return None
+            candidate = dataclasses.replace(current, **self._pending)  # type: ignore[arg-type]
+            self._pending = {}
+            if candidate == current:
+                return None
+            self._current = candidate
+            return candidate
+
+    def wait_at(self, boundary: Boundary) -> bool:
+        """Block while paused at this boundary. Returns True if the trainer waited.
+
+        ``"epoch"`` is the boundary before an epoch's roll-out; ``"iteration"`` the one
+        between two policy iterations.
+        """
+        with self._condition:
+            waited = False
+            self._waiting_at = boundary
+            try:
+                while self._paused and not self._stop:
+                    if self._grant == "iteration":
+                        self._grant = None  # one boundary granted, then pause again
+                        return waited
+                    if self._grant == "epoch":
+                        if boundary == "iteration":
+                            return waited
+                        if self._epoch_passes > 0:
+                            self._epoch_passes -= 1
+                            return waited
+                        self._grant = None  # reached the next epoch boundary: pause here
+                    waited = True
+                    self._condition.wait(timeout=0.5)
+                return waited
+            finally:
+                self._waiting_at = None

@@ -1,0 +1,311 @@
+"""Environments: look-up with clear errors, and a vector of envs stepped in worker processes.
+
+The Bullet locomotion envs come from pybullet-envs-gymnasium (importing it registers
+``AntBulletEnv-v0`` and friends); the MuJoCo ones are gymnasium's ``-v5`` envs (the paper
+used ``-v2``, which needs the dead mujoco-py). Any registered gymnasium env with a ``Box``
+action space works.
+
+Actions are passed to the env exactly as sampled, unclipped, as Spinning Up and the paper
+did. The Bullet envs clip them to [-1, 1] inside, but their electricity cost is computed from
+the unclipped action: that is part of the reward the paper optimised.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import difflib
+import itertools
+import multiprocessing as mp
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from multiprocessing.connection import Connection, wait
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+
+EnvFamily = Literal["bullet", "mujoco", "other"]
+
+# The paper's interaction budgets (Section "Experiments"): 4M for Bullet, 20M for MuJoCo.
+DEFAULT_TOTAL_STEPS: dict[EnvFamily, int] = {"bullet": 4_000_000, "mujoco": 20_000_000, "other": 1_000_000}
+
+
+class EnvError(ValueError):
+    """An env id that cannot be trained on; the message names the fix."""
+
+
+@contextlib.contextmanager
+def quiet_native_output() -> Iterator[None]:
+    """Silence what C code prints while an env is made or first reset (pybullet writes a
+    "build time" line to stderr and "argv[0]=" to stdout on every connect), which would
+    otherwise litter the progress lines. Exceptions still propagate and print as usual."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        saved = [os.dup(1), os.dup(2)]
+    except OSError:  # no real file descriptors (embedded): nothing to silence
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).fflush(None)  # C stdio may buffer: drop that text too
+        for descriptor, copy in zip((1, 2), saved, strict=True):
+            os.dup2(copy, descriptor)
+            os.close(copy)
+
+
+def register_envs() -> None:
+    """Register the Bullet envs with gymnasium (idempotent)."""
+    with quiet_native_output():
+        import pybullet_envs_gymnasium  # noqa: F401  (registers on import)
+
+
+def env_family(env_id: str) -> EnvFamily:
+    """Which simulator an env id runs on, from its registered entry point."""
+    register_envs()
+    entry = str(gym.spec(env_id).entry_point)
+    if "pybullet" in entry:
+        return "bullet"
+    if "mujoco" in entry:
+        return "mujoco"
+    return "other"
+
+
+def check_env_id(env_id: str) -> None:
+    """Raise :class:`EnvError` unless ``env_id`` is registered and has a Box action space."""
+    register_envs()
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.5)
+        hint = (
+            f"did you mean {', '.join(close)}?"
+            if close
+            else "see `python -c 'import gymnasium; gymnasium.pprint_registry()'`"
+        )
+        raise EnvError(f"unknown env id {env_id!r}: {hint}")
+    try:
+        with quiet_native_output():
+            env = gym.make(env_id)
+    except Exception as error:  # the env's own constructor failed: say which and why
+        raise EnvError(f"env {env_id!r} cannot be created ({type(error).__name__}: {error})") from error
+    try:
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise EnvError(
+                f"env {env_id!r} has a {type(env.action_space).__name__} action space; "
+                "ppg-viz trains Gaussian policies: pick an env with a continuous (Box) action space"
+            )
+        if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
+            raise EnvError(f"env {env_id!r} needs a flat Box observation space for the MLP policy")
+    finally:
+        env.close()
+
+
+def make_env(env_id: str, max_episode_steps: int) -> gym.Env:
+    """One env with the run's time limit (truncation, which bootstraps; Spinning Up's max_ep_len)."""
+    register_envs()
+    with quiet_native_output():
+        return gym.make(env_id, max_episode_steps=max_episode_steps)
+
+
+@dataclass(frozen=True)
+class EnvSpaces:
+    obs_dim: int
+    act_dim: int
+
+
+def env_spaces(env_id: str) -> EnvSpaces:
+    register_envs()
+    with quiet_native_output():
+        env = gym.make(env_id)
+    try:
+        return EnvSpaces(int(env.observation_space.shape[0]), int(env.action_space.shape[0]))
+    finally:
+        env.close()
+
+
+@dataclass(frozen=True)
+class VectorStep:
+    """What one step of ``E`` envs returns. Envs that ended are reset already."""
+
+    observations: np.ndarray
+    """``[E, obs_dim]`` the next observations (after a reset where an episode ended)."""
+    rewards: np.ndarray
+    """``[E]``"""
+    terminated: np.ndarray
+    """``[E]`` bool: a true end (no bootstrap)."""
+    truncated: np.ndarray
+    """``[E]`` bool: the time limit (bootstrap with V of the final observation)."""
+    final_observations: np.ndarray
+    """``[E, obs_dim]`` the last observation of the episodes that ended (rows of other envs are 0)."""
+
+
+def _step_env(env: gym.Env, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, np.ndarray | None]:
+    observation, reward, terminated, truncated, _ = env.step(action)
+    final = None
+    if terminated or truncated:
+        final = observation
+        observation, _ = env.reset()
+    return observation, float(reward), bool(terminated), bool(truncated), final
+
+
+class _EnvGroup:
+    """Envs stepped one after the other in the current process; the body of every worker."""
+
+    def __init__(self, env_id: str, max_episode_steps: int, seeds: list[int]) -> None:
+        self.envs = [make_env(env_id, max_episode_steps) for _ in seeds]
+        with quiet_native_output():  # pybullet connects (and prints) on the first reset
+            self.first_observations = np.stack(
+                [env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds, strict=True)]
+            )
+        for env, seed in zip(self.envs, seeds, strict=True):
+            env.action_space.seed(seed)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+        count = len(self.envs)
+        observations = np.empty_like(self.first_observations)
+        finals = np.zeros_like(self.first_observations)
+        rewards = np.empty(count)
+        terminated = np.zeros(count, dtype=bool)
+        truncated = np.zeros(count, dtype=bool)
+        for index, env in enumerate(self.envs):
+            observation, rewards[index], terminated[index], truncated[index], final = _step_env(env, actions[index])
+            observations[index] = observation
+            if final is not None:
+                finals[index] = final
+        return observations, rewards, terminated, truncated, finals
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _worker(connection: Connection, env_id: str, max_episode_steps: int, seeds: list[int]) -> None:
+    try:
+        group = _EnvGroup(env_id, max_episode_steps, seeds)
+        connection.send(("ready", group.first_observations))
+        while True:
+            command, payload = connection.recv()
+            if command == "step":
+                connection.send(("ok", group.step(payload)))
+            elif command == "close":
+                group.close()
+                connection.send(("ok", None))
+                return
+    except (EOFError, KeyboardInterrupt, BrokenPipeError):
+        return
+    except Exception as error:  # report the env's failure to the trainer instead of hanging it
+        connection.send(("error", f"{type(error).__name__}: {error}"))
+
+
+class VectorEnv:
+    """``E`` copies of an env, spread over ``W = min(E, workers)`` processes (or in-process for E = 1).
+
+    Each env is seeded with its own seed (``seeds[i]``), so a run is reproducible for a
+    given seed and number of envs. Episodes that end are reset at once and their final
+    observation is handed back for bootstrapping (gymnasium's "same-step" autoreset).
+    """
+
+    def __init__(self, env_id: str, max_episode_steps: int, seeds: list[int], *, workers: int) -> None:
+        self.num_envs = len(seeds)
+        self._connections: list[Connection] = []
+        self._processes: list[mp.process.BaseProcess] = []
+        self._slices: list[slice] = []
+        self._local: _EnvGroup | None = None
+        self._local_pending = np.empty(0)
+        self._ready: list[object] = []
+        if self.num_envs == 1 or workers <= 1:
+            self._local = _EnvGroup(env_id, max_episode_steps, seeds)
+            self.first_observations = self._local.first_observations
+            return
+        workers = min(workers, self.num_envs)
+        context = mp.get_context("spawn")  # fork after torch and pybullet have started is unsafe
+        bounds = np.linspace(0, self.num_envs, workers + 1).round().astype(int)
+        for start, stop in itertools.pairwise(bounds):
+            parent, child = context.Pipe()
+            process = context.Process(
+                target=_worker, args=(child, env_id, max_episode_steps, seeds[start:stop]), daemon=True
+            )
+            process.start()
+            child.close()
+            self._connections.append(parent)
+            self._processes.append(process)
+            self._slices.append(slice(int(start), int(stop)))
+        firsts = [self._receive(connection) for connection in self._connections]
+        self.first_observations = np.concatenate(firsts)
+
+    def _receive(self, connection: Connection) -> object:
+        try:
+            status, payload = connection.recv()
+        except EOFError as error:
+            raise RuntimeError("an env worker process died; see its output above") from error
+        if status == "error":
+            raise RuntimeError(f"an env worker failed: {payload}")
+        return payload
+
+    @property
+    def groups(self) -> list[slice]:
+        """The envs each worker steps together (one group in-process)."""
+        return self._slices if self._local is None else [slice(0, self.num_envs)]
+
+    def send(self, group: int, actions: np.ndarray) -> None:
+        """Start stepping one group's envs with ``actions [group size, act_dim]``."""
+        if self._local is not None:
+            self._local_pending = actions
+        else:
+            self._connections[group].send(("step", actions))
+
+    def receive(self) -> tuple[int, VectorStep]:
+        """Wait for any group whose step is done: ``(group, its step)``.
+
+        Groups are handled as soon as each is ready, so no worker waits for another.
+        """
+        if self._local is not None:
+            return 0, VectorStep(*self._local.step(self._local_pending))
+        if not self._ready:
+            self._ready = list(wait(self._connections))
+        connection = self._ready.pop()
+        group = self._connections.index(connection)  # type: ignore[arg-type]
+        return group, VectorStep(*self._receive(connection))  # type: ignore[misc]
+
+    def step(self, actions: np.ndarray) -> VectorStep:
+        """Step every env with its row of ``actions [E, act_dim]`` and wait for all."""
+        groups = self.groups
+        for index, part in enumerate(groups):
+            self.send(index, actions[part])
+        results: dict[int, VectorStep] = dict(self.receive() for _ in groups)
+        return VectorStep(
+            *(
+                np.concatenate([getattr(results[index], name) for index in range(len(groups))])
+                for name in VectorStep.__dataclass_fields__
+            )
+        )
+
+    def close(self) -> None:
+        if self._local is not None:
+            self._local.close()
+            return
+        for connection in self._connections:
+            try:
+                connection.send(("close", None))
+                connection.recv()
+            except (OSError, EOFError):
+                pass
+        for process in self._processes:
+            process.join(timeout=5)
+            if process.is_alive():
+                process.kill()
+        self._connections.clear()
+        self._processes.clear()
+
+    def __enter__(self) -> VectorEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -438,11 +438,12 @@ class Trainer:
                 )
             if final:
                 return iteration, early, first, stats
+            # The boundary between iterations: a paused run shows this snapshot and waits.
+            self.control.wait_at("iteration")
             # Line 13: a step of gradient ascent on the objective.
             self.policy_optimizer.zero_grad(set_to_none=True)
             (-objective).backward()
             self.policy_optimizer.step()
-            self.control.wait_at("iteration")
         raise AssertionError("unreachable: the last iteration always returns")
 
     def _fit_value(self, batch: _Batch) -> tuple[float, float, int]:

@@ -1,0 +1,68 @@
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo
+
+
+@dataclass
+class Recorder(BaseObserver):
+    """Keeps every record it is given."""
+
+    infos: list[RunInfo] = field(default_factory=list)
+    iterations: list[IterationRecord] = field(default_factory=list)
+    epochs: list[EpochRecord] = field(default_factory=list)
+    events: list[EventRecord] = field(default_factory=list)
+    ended: int = 0
+
+    def on_run_start(self, info: RunInfo) -> None:
+        self.infos.append(info)
+
+    def on_iteration(self, record: IterationRecord) -> None:
+        self.iterations.append(record)
+
+    def on_epoch(self, record: EpochRecord) -> None:
+        self.epochs.append(record)
+
+    def on_event(self, record: EventRecord) -> None:
+        self.events.append(record)
+
+    def on_run_end(self) -> None:
+        self.ended += 1
+
+
+class BrokenAfter(gym.Env):
+    """A tiny real env that turns an observation (or the reward) non-finite after some steps."""
+
+    def __init__(self, after: int = 150, what: str = "observation") -> None:
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.after, self.what, self.steps = after, what, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.np_random.standard_normal(3).astype(np.float32), {}
+
+    def step(self, action):
+        self.steps += 1
+        observation = self.np_random.standard_normal(3).astype(np.float32)
+        reward = float(-np.square(action).sum())
+        if self.steps > self.after:
+            if self.what == "observation":
+                observation[0] = np.nan
+            else:
+                reward = float("inf")
+        return observation, reward, False, False, {}
+
+
+gym.register("TestBrokenObservation-v0", entry_point=BrokenAfter, kwargs={"what": "observation"})
+gym.register("TestBrokenReward-v0", entry_point=BrokenAfter, kwargs={"what": "reward"})
+
+
+@pytest.fixture
+def recorder() -> Recorder:
+    return Recorder()

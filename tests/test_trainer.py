@@ -1,0 +1,143 @@
+"""A tiny in-process training run: the records, the early stop, the value fit, the run folder."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ppg_core.config import TrainConfig
+from ppg_core.objectives import PointClass, classify_points, clip_rule_of, clip_thresholds
+from ppg_core.trainer import Trainer
+
+ENV = "InvertedPendulumBulletEnv-v0"
+
+
+def small(**overrides) -> TrainConfig:
+    values = dict(
+        env=ENV, epochs=2, steps_per_epoch=400, num_envs=2, num_workers=1, max_iterations=10, value_iterations=5
+    )
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+def train(tmp_path: Path, recorder, **overrides):
+    trainer = Trainer(small(**overrides), run_dir=tmp_path / "run", observers=[recorder])
+    return trainer, trainer.run()
+
+
+@pytest.mark.parametrize("algo", ["ppg", "ppo", "ppg-nclip"])
+def test_snapshots_of_every_iteration(tmp_path: Path, recorder, algo: str) -> None:
+    _, result = train(tmp_path, recorder, algo=algo, target_kl=None)
+    assert result.status == "finished"
+    records = recorder.iterations
+    assert [record.update for record in records] == list(range(len(records)))
+    for epoch in (0, 1):
+        snapshots = [record for record in records if record.epoch == epoch]
+        # n steps: a snapshot before each and one after the last, which is the final one.
+        assert [record.iteration for record in snapshots] == list(range(11))
+        assert [record.final for record in snapshots] == [False] * 10 + [True]
+        assert np.all(snapshots[0].log_ratio == 0.0), "iteration 0 is before the first step: all d = 0"
+        assert snapshots[0].stats.counts.axis == 400
+        assert np.any(snapshots[-1].log_ratio != 0.0)
+        assert all(record.batch is snapshots[0].batch for record in snapshots)
+    for record in records:
+        counts = record.stats.counts
+        assert counts.q1 + counts.q2 + counts.q3 + counts.q4 + counts.axis == 400
+        assert record.stats.objective == pytest.approx(record.stats.objective_pos + record.stats.objective_neg)
+        assert record.stats.mean_d == pytest.approx(-record.stats.kl_k1)
+        assert record.stats.kl_k3 >= 0 and record.stats.kl_exact >= 0 and record.stats.kl_exact_reverse >= 0
+        assert not record.log_ratio.flags.writeable and not record.advantages.flags.writeable
+        # The classes the view will draw agree with the counts of the run's own rule.
+        settings = record.settings
+        upper, lower = clip_thresholds(
+            clip_rule_of(algo), upper=settings.upper, lower=settings.lower, clip_ratio=settings.clip_ratio
+        )
+        classes = classify_points(record.advantages, record.log_ratio, upper_line=upper, lower_line=lower)
+        own = {
+            "ppg": (counts.ppg_clip_upper, counts.ppg_clip_lower),
+            "ppo": (counts.ppo_clip_upper, counts.ppo_clip_lower),
+        }
+        want_upper, want_lower = own.get(algo, (0, 0))
+        assert int((classes == PointClass.Q1_CLIPPED).sum()) == want_upper
+        assert int((classes == PointClass.Q3_CLIPPED).sum()) == want_lower
+    first = records[0]
+    assert first.stats.entropy == pytest.approx(0.9189, abs=1e-4)
+    assert abs(float(first.advantages.mean())) < 1e-5 and float(first.advantages.std()) == pytest.approx(1.0, abs=1e-4)
+    assert recorder.ended == 1 and len(recorder.epochs) == 2
+
+
+def test_early_stop_fires_when_k1_exceeds_the_target(tmp_path: Path, recorder) -> None:
+    target = 1e-4
+    _, result = train(tmp_path, recorder, algo="ppg", target_kl=target, max_iterations=40, value_iterations=7)
+    assert result.status == "finished"
+    fired = [record for record in recorder.iterations if record.early_stop]
+    assert fired, "a target this small must stop the policy loop"
+    for record in recorder.iterations:
+        before = [
+            other for other in recorder.iterations if other.epoch == record.epoch and other.iteration < record.iteration
+        ]
+        if record.early_stop:
+            assert record.stats.kl_k1 > target and record.final
+            assert all(other.stats.kl_k1 <= target for other in before)
+    for epoch in recorder.epochs:
+        stopped = [record for record in fired if record.epoch == epoch.epoch]
+        assert epoch.early_stopped == bool(stopped)
+        if stopped:
+            assert epoch.stop_iteration == stopped[0].iteration < 40
+        assert epoch.value_steps == 7, "the value fit runs all its steps, also after an early stop"
+        assert epoch.value_loss_after < epoch.value_loss_before
+    assert any(event.kind == "early_stop" for event in recorder.events)
+
+
+def test_vpg_takes_one_step_and_never_stops_early(tmp_path: Path, recorder) -> None:
+    _, result = train(tmp_path, recorder, algo="vpg", target_kl=1e-9, max_iterations=None)
+    assert result.status == "finished"
+    assert [record.iteration for record in recorder.iterations] == [0, 1, 0, 1]
+    assert not any(record.early_stop for record in recorder.iterations)
+    assert all(epoch.stop_iteration == 1 and not epoch.early_stopped for epoch in recorder.epochs)
+    # The post-step snapshot is logged too: VPG's KL is not always ~0 (Spinning Up's trap).
+    assert recorder.iterations[1].stats.kl_exact > 0
+
+
+def test_run_folder_files_and_weights_only_checkpoints(tmp_path: Path, recorder) -> None:
+    trainer, _ = train(tmp_path, recorder, checkpoint_every=1)
+    run = tmp_path / "run"
+    rows = (run / "progress.csv").read_text().splitlines()
+    assert rows[0].startswith("Epoch,AverageEpRet,StdEpRet,MaxEpRet,MinEpRet,EpLen")
+    assert [row.split(",")[0] for row in rows[1:]] == ["0", "1"]
+    assert len((run / "timing.csv").read_text().splitlines()) == 3
+    assert sorted(path.name for path in (run / "checkpoints").iterdir()) == [
+        "epoch_00001.pt",
+        "epoch_00002.pt",
+        "last.pt",
+    ]
+    state = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    assert state["epochs_done"] == 2 and state["env"] == ENV
+    torch.testing.assert_close(state["policy"]["log_std"], trainer.policy.log_std.detach())
+    # Episode returns are raw sums of the env's rewards (InvertedPendulum pays 1 per step).
+    for epoch in recorder.epochs:
+        np.testing.assert_allclose(epoch.episode_returns, epoch.episode_lengths)
+
+
+def test_non_finite_observation_stops_cleanly_and_keeps_the_last_checkpoint(tmp_path: Path, recorder) -> None:
+    # The env breaks after 150 steps of each env: epoch 0 (100 steps per env) is good, epoch 1 is not.
+    config = small(env="TestBrokenObservation-v0", epochs=3, steps_per_epoch=200, num_envs=2)
+    trainer = Trainer(config, run_dir=tmp_path / "run", observers=[recorder])
+    result = trainer.run()
+    assert result.status == "non_finite" and "NaN or inf" in result.reason
+    assert result.epochs_done == 1
+    state = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)
+    assert state["epochs_done"] == 1
+    assert [event.kind for event in recorder.events][-1] == "nan_guard"
+    assert recorder.ended == 1
+
+
+def test_infinite_reward_is_caught_before_it_reaches_the_policy(tmp_path: Path, recorder) -> None:
+    config = small(env="TestBrokenReward-v0", epochs=2, steps_per_epoch=200, num_envs=2)
+    result = Trainer(config, run_dir=tmp_path / "run", observers=[recorder]).run()
+    assert result.status == "non_finite"
+    assert all(math.isfinite(record.stats.objective) for record in recorder.iterations)

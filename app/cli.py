@@ -6,9 +6,11 @@ is written before every check has passed.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,14 +28,39 @@ EXIT_INTERRUPTED = 130
 
 
 @dataclass(frozen=True)
-class TrainCommand:
-    """Train VPG, PPO, PPG or PPG-NCLIP and watch the advantage-policy plane."""
+class ServeOptions:
+    """Where the browser view is served."""
 
-    config: tyro.conf.OmitArgPrefixes[TrainConfig]
-    viewer: bool = True
-    """Serve the live browser view (--no-viewer for a headless run). The rerun view comes with the next release."""
+    host: str = "127.0.0.1"
+    """Interface to bind. Anything but loopback lets anyone who can reach the port watch."""
+    port: int = 9876
+    """rerun's gRPC port (the next free one above it if taken)."""
+    web_port: int = 9090
+    """The web viewer page's port (the next free one above it if taken)."""
     open: bool = True
     """Open a browser on the view when the machine has one (--no-open not to)."""
+
+
+@dataclass(frozen=True)
+class TrainCommand:
+    """Train VPG, PPO, PPG or PPG-NCLIP and watch the advantage-policy plane in a browser."""
+
+    config: tyro.conf.OmitArgPrefixes[TrainConfig]
+    serve: tyro.conf.OmitArgPrefixes[ServeOptions]
+    viewer: bool = True
+    """Serve rerun's web viewer live (--no-viewer for a headless run; run.rrd is written either way)."""
+    plane_first_epochs: int = 3
+    """run.rrd keeps the full point cloud of every snapshot of the first epochs ..."""
+    plane_every: int = 50
+    """... and of every k-th epoch after (every scalar of every snapshot is always kept)."""
+    plane_max_points: int | None = None
+    """Keep at most this many points per snapshot (an even subsample). Default: all."""
+    robot: bool = True
+    """Render clips of the current policy into the robot panel (--no-robot not to)."""
+    robot_every: int = 10
+    """Render a clip every this many epochs."""
+    robot_frames: int = 100
+    """Frames per clip (fewer if the episode ends first)."""
 
 
 def fail(message: str) -> NoReturn:
@@ -92,16 +119,54 @@ def train(args: Sequence[str]) -> int:
     run_dir = config.resume if resume else (config.out or default_run_dir(config))
     assert run_dir is not None
 
+    for name in ("plane_first_epochs", "plane_every", "robot_every", "robot_frames"):
+        if getattr(command, name) <= 0:
+            fail(f"--{name.replace('_', '-')} must be positive, got {getattr(command, name)}")
+    if command.plane_max_points is not None and command.plane_max_points <= 0:
+        fail(f"--plane-max-points must be positive, got {command.plane_max_points}")
+
     from app.progress import TerminalProgress
+    from app.recording import PlaneBudget, RerunRecorder
+    from app.robot import RobotRenderer
+    from app.viewer import RerunWebViewer, ViewerError, loopback_warning
     from ppg_core.control import Control
+    from ppg_core.records import QueuedObserver
     from ppg_core.trainer import Trainer
 
+    viewer = None
+    if command.viewer:
+        warning = loopback_warning(command.serve.host)
+        if warning:
+            print(warning, file=sys.stderr)
+        try:
+            viewer = RerunWebViewer.start(
+                host=command.serve.host, grpc_port=command.serve.port, web_port=command.serve.web_port
+            )
+        except ViewerError as error:
+            fail(f"{error} (train without it: --no-viewer)")
+    budget = PlaneBudget(command.plane_first_epochs, command.plane_every, command.plane_max_points)
+    recorder = RerunRecorder(run_dir / "run.rrd", grpc_url=viewer.grpc_url if viewer else None, budget=budget)
     control = Control()
-    observers = [TerminalProgress()]
+    observers: list = [TerminalProgress()]
+    if command.robot:
+        observers.append(
+            RobotRenderer(recorder.log_frame, every_epochs=command.robot_every, frames=command.robot_frames)
+        )
+    observers.append(QueuedObserver(recorder))
     try:
         trainer = Trainer(config, run_dir=run_dir, observers=observers, control=control, resume=resume)
     except ConfigError as error:
+        if viewer:
+            viewer.stop()
         fail(str(error))
+    if viewer:
+        if (viewer.grpc_port, viewer.web_port) != (command.serve.port, command.serve.web_port):
+            print(
+                f"ports {command.serve.port}/{command.serve.web_port} were taken: using {viewer.grpc_port}/{viewer.web_port}"
+            )
+        print(f"live view: {viewer.url}", flush=True)
+        if command.serve.open:
+            viewer.open_browser()
 
     def stop_on_signal(signum: int, frame: FrameType | None) -> None:
         raise KeyboardInterrupt
@@ -115,17 +180,93 @@ def train(args: Sequence[str]) -> int:
             f"continue with: ppg-viz train --resume {run_dir}",
             file=sys.stderr,
         )
+        if viewer:
+            viewer.stop()
         return EXIT_INTERRUPTED
+    if viewer and sys.stdin.isatty() and result.status == "finished":
+        print(f"training done; the view stays at {viewer.url} until Ctrl-C", flush=True)
+        with contextlib.suppress(KeyboardInterrupt):
+            while viewer.process.poll() is None:
+                time.sleep(0.5)
+    if viewer:
+        viewer.stop()
     if result.status == "non_finite":
         fail(
             f"stopped at epoch {result.epochs_done}: {result.reason}; the last good checkpoint is {run_dir}/checkpoints/last.pt "
             "(lower --pi-lr or check the env's observations and rewards)"
         )
-    print(f"done: {result.epochs_done} epochs in {run_dir} (progress.csv, checkpoints/)")
+    print(
+        f"done: {result.epochs_done} epochs in {run_dir} (run.rrd, progress.csv, checkpoints/); replay: ppg-viz replay {run_dir / 'run.rrd'}"
+    )
     return 0
 
 
-COMMANDS = {"train": train}
+@dataclass(frozen=True)
+class ReplayCommand:
+    """Serve rerun's web viewer for saved runs: ppg-viz replay runs/A/run.rrd [runs/B/run.rrd ...]."""
+
+    files: tyro.conf.Positional[tuple[Path, ...]]
+    """One or more .rrd files (several open side by side, e.g. PPG against PPO)."""
+    serve: tyro.conf.OmitArgPrefixes[ServeOptions]
+    serve_secs: float | None = None
+    """Stop after this many seconds (default: serve until Ctrl-C)."""
+
+
+def replay(args: Sequence[str]) -> int:
+    command = tyro.cli(ReplayCommand, args=list(args), prog="ppg-viz replay")
+    from app.rrd import RrdError, check_rrd, readable_path
+    from app.viewer import RerunWebViewer, ViewerError, loopback_warning
+
+    if not command.files:
+        fail("give at least one .rrd file: ppg-viz replay runs/<run>/run.rrd")
+    paths = []
+    for path in command.files:
+        try:
+            check = check_rrd(path)
+        except RrdError as error:
+            fail(str(error))
+        if check.truncated:
+            print(
+                f"warning: {path} is cut after {check.whole_bytes} of {check.total_bytes} bytes "
+                f"({check.messages} whole messages): replaying those, the last {check.total_bytes - check.whole_bytes} bytes are dropped",
+                file=sys.stderr,
+            )
+        paths.append(readable_path(check))
+    warning = loopback_warning(command.serve.host)
+    if warning:
+        print(warning, file=sys.stderr)
+    try:
+        viewer = RerunWebViewer.start(
+            host=command.serve.host, grpc_port=command.serve.port, web_port=command.serve.web_port, files=paths
+        )
+    except ViewerError as error:
+        fail(str(error))
+    if (viewer.grpc_port, viewer.web_port) != (command.serve.port, command.serve.web_port):
+        print(
+            f"ports {command.serve.port}/{command.serve.web_port} were taken: using {viewer.grpc_port}/{viewer.web_port}"
+        )
+    print(f"replaying {len(paths)} file(s): {viewer.url}", flush=True)
+    if command.serve.open:
+        viewer.open_browser()
+
+    def stop_on_signal(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop_on_signal)
+    try:
+        if command.serve_secs is not None:
+            time.sleep(command.serve_secs)
+        else:
+            while viewer.process.poll() is None:
+                time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+    return 0
+
+
+COMMANDS = {"train": train, "replay": replay}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

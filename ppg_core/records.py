@@ -105,6 +105,8 @@ class EpochRecord:
 
     epoch: int
     env_steps: int
+    last_update: int
+    """The update counter of the epoch's last snapshot."""
     episode_returns: np.ndarray
     """``[episodes]`` raw, unnormalised returns of the episodes that ended in this epoch."""
     episode_lengths: np.ndarray
@@ -130,6 +132,9 @@ class EpochRecord:
     epoch_secs: float
     wall_secs: float
     """Since the run (or the resumed part) started."""
+    policy_state: dict[str, np.ndarray]
+    """The policy's parameters after this epoch's update (read-only copies): what a robot
+    renderer or an offline analysis needs to run the current policy."""
 
     @property
     def return_mean(self) -> float:

@@ -107,7 +107,7 @@ class Trainer:
         self,
         config: TrainConfig,
         *,
-        run_dir: Path,
+        run_dir: Path | str,
         observers: Sequence[Observer] = (),
         control: Control | None = None,
         resume: bool = False,
@@ -132,6 +132,7 @@ class Trainer:
         self.env_steps = 0
         self.episodes_started: np.ndarray | None = None
 
+        run_dir = Path(run_dir)
         if resume:
             self.files = RunFiles(run_dir)
             self._restore(self.files.load_checkpoint())
@@ -286,6 +287,7 @@ class Trainer:
         record = EpochRecord(
             epoch=self.epoch - 1,
             env_steps=self.env_steps,
+            last_update=self.update - 1,
             episode_returns=frozen_array(rollout.episode_returns),
             episode_lengths=frozen_array(rollout.episode_lengths),
             stop_iteration=iterations,
@@ -304,6 +306,9 @@ class Trainer:
             steps_per_second=steps / epoch_secs,
             epoch_secs=epoch_secs,
             wall_secs=time.perf_counter() - started,
+            policy_state={
+                name: frozen_array(value.detach().numpy().copy()) for name, value in self.policy.state_dict().items()
+            },
         )
         self.files.append_epoch(record)
         numbered = self.epoch % config.checkpoint_every == 0 or self.epoch == self.total_epochs

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,10 @@ import torch
 
 from ppg_core.config import TrainConfig
 from ppg_core.objectives import PointClass, classify_points, clip_rule_of, clip_thresholds
+from ppg_core.records import QueuedObserver
 from ppg_core.trainer import Trainer
+
+from .conftest import Recorder
 
 ENV = "InvertedPendulumBulletEnv-v0"
 
@@ -24,8 +28,8 @@ def small(**overrides) -> TrainConfig:
     return TrainConfig(**values)
 
 
-def train(tmp_path: Path, recorder, **overrides):
-    trainer = Trainer(small(**overrides), run_dir=tmp_path / "run", observers=[recorder])
+def train(tmp_path: Path, recorder, observers_extra=(), **overrides):
+    trainer = Trainer(small(**overrides), run_dir=tmp_path / "run", observers=[recorder, *observers_extra])
     return trainer, trainer.run()
 
 
@@ -141,3 +145,24 @@ def test_infinite_reward_is_caught_before_it_reaches_the_policy(tmp_path: Path, 
     result = Trainer(config, run_dir=tmp_path / "run", observers=[recorder]).run()
     assert result.status == "non_finite"
     assert all(math.isfinite(record.stats.objective) for record in recorder.iterations)
+
+
+class SlowViewer(Recorder):
+    """A viewer that takes 30 ms per plane snapshot: far slower than the trainer."""
+
+    def on_iteration(self, record) -> None:
+        time.sleep(0.03)
+        super().on_iteration(record)
+
+
+def test_a_slow_viewer_drops_plane_snapshots_never_scalars(tmp_path: Path, recorder) -> None:
+    slow = SlowViewer()
+    queued = QueuedObserver(slow, max_queued=2)
+    train(tmp_path, recorder, observers_extra=[queued], max_iterations=30, target_kl=None)
+    assert len(recorder.iterations) == 62
+    assert len(slow.epochs) == 2 and slow.ended == 1, "epoch records and the end always arrive"
+    assert queued.dropped > 0 and len(slow.iterations) + queued.dropped == 62
+    reported = sum(
+        int(event.message.split("dropped ")[1].split()[0]) for event in slow.events if event.kind == "dropped_frames"
+    )
+    assert 0 < reported <= queued.dropped

@@ -1,0 +1,194 @@
+"""The robot panel: headless-rendered clips of the current policy, made in a worker process.
+
+Every ``every_epochs`` epochs the renderer process receives the policy's parameters (from
+the epoch record), runs one episode of the policy's mean action in its own copy of the env,
+and renders up to ``frames`` frames with the engine's headless renderer (pybullet's
+TinyRenderer; MuJoCo through EGL). It runs at the lowest CPU priority, so on a busy machine
+it only uses time the trainer leaves idle, and a clip still in progress makes the next
+request be skipped rather than queued: rendering never stalls training.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import multiprocessing as mp
+import os
+import queue
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ppg_core.records import BaseObserver, EpochRecord, RunInfo
+
+FrameSink = Callable[[int, int, bytes, int, int], None]
+"""``(epoch, frame, png, update, env_steps)``."""
+
+
+@dataclass(frozen=True)
+class ClipRequest:
+    epoch: int
+    update: int
+    env_steps: int
+    policy_state: dict[str, np.ndarray]
+
+
+def encode_png(frame: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(frame[..., :3])).save(buffer, format="PNG", optimize=False, compress_level=6)
+    return buffer.getvalue()
+
+
+def _make_render_env(env_id: str, width: int, height: int, max_episode_steps: int):
+    import gymnasium as gym
+
+    from ppg_core.envs import env_family, quiet_native_output, register_envs
+
+    register_envs()
+    with quiet_native_output():
+        if env_family(env_id) == "mujoco":
+            env = gym.make(
+                env_id, render_mode="rgb_array", width=width, height=height, max_episode_steps=max_episode_steps
+            )
+        else:
+            env = gym.make(env_id, render_mode="rgb_array", max_episode_steps=max_episode_steps)
+            unwrapped = env.unwrapped
+            if hasattr(unwrapped, "_render_width"):  # pybullet-envs: TinyRenderer's image size
+                unwrapped._render_width, unwrapped._render_height = width, height
+    return env
+
+
+def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, hidden_sizes: tuple[int, ...],
+                   obs_dim: int, act_dim: int, frames: int, width: int, height: int, max_episode_steps: int) -> None:  # fmt: skip
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless OpenGL for MuJoCo; osmesa fails here
+    with contextlib.suppress(OSError):
+        os.nice(19)  # only idle CPU: the trainer always comes first
+    import torch
+
+    from ppg_core.envs import quiet_native_output
+    from ppg_core.networks import GaussianPolicy, NumpyActor
+
+    torch.set_num_threads(1)
+    env = _make_render_env(env_id, width, height, max_episode_steps)
+    policy = GaussianPolicy(obs_dim, act_dim, hidden_sizes, -0.5)
+    while True:
+        request: ClipRequest | None = requests.get()
+        if request is None:
+            break
+        policy.load_state_dict(
+            {name: torch.from_numpy(np.array(value)) for name, value in request.policy_state.items()}
+        )
+        actor = NumpyActor(policy)
+        with quiet_native_output():
+            observation, _ = env.reset(seed=request.epoch)
+        for frame in range(frames):
+            image = env.render()
+            frames_out.put((request.epoch, frame, encode_png(np.asarray(image)), request.update, request.env_steps))
+            observation, _, terminated, truncated, _ = env.step(actor.mean(observation[None])[0])
+            if terminated or truncated:
+                break
+        frames_out.put((request.epoch, -1, b"", request.update, request.env_steps))  # clip done
+    env.close()
+
+
+class RobotRenderer(BaseObserver):
+    """Asks a render process for a clip every ``every_epochs`` epochs and hands frames to ``sink``."""
+
+    def __init__(
+        self, sink: FrameSink, *, every_epochs: int = 10, frames: int = 100, width: int = 240, height: int = 180
+    ) -> None:
+        self.sink = sink
+        self.every_epochs = every_epochs
+        self.frames = frames
+        self.width, self.height = width, height
+        self.clips_requested = 0
+        self.clips_skipped = 0
+        self.frames_logged = 0
+        self._busy = threading.Event()
+        self._process: mp.process.BaseProcess | None = None
+        self._requests: mp.Queue | None = None
+        self._frames: mp.Queue | None = None
+        self._reader: threading.Thread | None = None
+
+    def on_run_start(self, info: RunInfo) -> None:
+        context = mp.get_context("spawn")
+        self._requests, self._frames = context.Queue(maxsize=1), context.Queue(maxsize=4 * self.frames)
+        hidden = tuple(info.config["hidden_sizes"])
+        self._process = context.Process(
+            target=_render_worker,
+            args=(
+                self._requests,
+                self._frames,
+                info.env_id,
+                hidden,
+                info.obs_dim,
+                info.act_dim,
+                self.frames,
+                self.width,
+                self.height,
+                int(info.config["max_episode_steps"]),
+            ),  # fmt: skip
+            daemon=True,
+            name="ppg-viz-robot-renderer",
+        )
+        self._process.start()
+        self._reader = threading.Thread(target=self._read_frames, daemon=True, name="robot-frames")
+        self._reader.start()
+
+    def _read_frames(self) -> None:
+        assert self._frames is not None
+        while True:
+            try:
+                item = self._frames.get(timeout=0.5)
+            except queue.Empty:
+                if self._process is None or not self._process.is_alive():
+                    return
+                continue
+            except (EOFError, OSError):
+                return
+            if item is None:
+                return
+            epoch, frame, png, update, env_steps = item
+            if frame < 0:
+                self._busy.clear()
+                continue
+            self.sink(epoch, frame, png, update, env_steps)
+            self.frames_logged += 1
+
+    def on_epoch(self, record: EpochRecord) -> None:
+        if record.epoch % self.every_epochs != 0 or self._requests is None:
+            return
+        if self._busy.is_set():
+            self.clips_skipped += 1  # the last clip is still rendering: skip, never queue
+            return
+        self._busy.set()
+        self.clips_requested += 1
+        self._requests.put(ClipRequest(record.epoch, record.last_update, record.env_steps, dict(record.policy_state)))
+
+    def wait_idle(self, timeout_secs: float) -> bool:
+        """Wait for the clip in progress (tests and the end of a run)."""
+        deadline = threading.Event()
+        waited = 0.0
+        while self._busy.is_set() and waited < timeout_secs:
+            deadline.wait(0.05)
+            waited += 0.05
+        return not self._busy.is_set()
+
+    def on_run_end(self) -> None:
+        if self._requests is not None:
+            with contextlib.suppress(Exception):
+                self._requests.put(None, timeout=1)
+        if self._process is not None:
+            self._process.join(timeout=10)
+            if self._process.is_alive():
+                self._process.kill()
+        if self._frames is not None:
+            with contextlib.suppress(Exception):
+                self._frames.put(None, timeout=1)
+        if self._reader is not None:
+            self._reader.join(timeout=5)
+        self._process = None

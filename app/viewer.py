@@ -1,0 +1,177 @@
+"""Serving rerun's web viewer on loopback, live or for saved files.
+
+rerun's Python ``serve_grpc``/``serve_web_viewer`` bind every interface and take no bind
+address; the ``rerun`` CLI does, so we run it as a child process in its own process group
+(it wraps a native binary: stopping the group stops both).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
+import webbrowser
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+DEFAULT_GRPC_PORT = 9876
+DEFAULT_WEB_PORT = 9090
+SERVER_MEMORY_LIMIT = "2GB"
+"""The web viewer keeps about 2.3 GB at most whatever its limit says; the server buffer for
+late-joining browsers is kept below that."""
+
+
+class ViewerError(RuntimeError):
+    """The viewer could not start; the message says why and what to do."""
+
+
+def port_is_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def next_free_port(host: str, start: int, *, avoid: tuple[int, ...] = (), tries: int = 200) -> int:
+    """``start`` if it is free, else the next free port above it."""
+    for port in range(start, min(start + tries, 65536)):
+        if port not in avoid and port_is_free(host, port):
+            return port
+    raise ViewerError(f"no free port in {start}..{start + tries - 1} on {host}: pass --port and --web-port")
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` console script next to this Python (the venv's), else on PATH."""
+    beside = Path(sys.executable).with_name("rerun")
+    if beside.exists():
+        return str(beside)
+    found = shutil.which("rerun")
+    if found is None:
+        raise ViewerError("the rerun CLI is not installed: pip install rerun-sdk (make setup does)")
+    return found
+
+
+def loopback_warning(host: str) -> str | None:
+    if host in LOOPBACK:
+        return None
+    return f"warning: --host {host} is not loopback: anyone who can reach ports on this machine can watch the run"
+
+
+@dataclass
+class RerunWebViewer:
+    """A running ``rerun --serve-web``: a gRPC server (``grpc_port``) and the web viewer page (``web_port``)."""
+
+    host: str
+    grpc_port: int
+    web_port: int
+    process: subprocess.Popen[bytes]
+    files: list[Path] = field(default_factory=list)
+    log: IO[bytes] | None = None
+
+    @property
+    def grpc_url(self) -> str:
+        """Where an SDK sends a live recording."""
+        return f"rerun+http://{self._url_host}:{self.grpc_port}/proxy"
+
+    @property
+    def url(self) -> str:
+        """The page to open in a browser."""
+        return f"http://{self._url_host}:{self.web_port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
+
+    @property
+    def _url_host(self) -> str:
+        return "127.0.0.1" if self.host in ("0.0.0.0", "127.0.0.1", "localhost") else self.host
+
+    @classmethod
+    def start(
+        cls,
+        *,
+        host: str = "127.0.0.1",
+        grpc_port: int = DEFAULT_GRPC_PORT,
+        web_port: int = DEFAULT_WEB_PORT,
+        files: list[Path] | None = None,
+        startup_timeout_secs: float = 30.0,
+    ) -> RerunWebViewer:
+        """Start on the given ports, or the next free ones above them."""
+        grpc_port = next_free_port(host, grpc_port)
+        web_port = next_free_port(host, web_port, avoid=(grpc_port,))
+        command = [
+            rerun_executable(),
+            "--serve-web",
+            "--bind",
+            host,
+            "--port",
+            str(grpc_port),
+            "--web-viewer-port",
+            str(web_port),
+            "--server-memory-limit",
+            SERVER_MEMORY_LIMIT,
+            *[str(path) for path in files or []],
+        ]
+        # Its log goes to a file, never a pipe nobody reads (a full pipe would stall it).
+        log = tempfile.TemporaryFile()
+        process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True)
+        viewer = cls(host, grpc_port, web_port, process, list(files or []), log)
+        viewer._wait_until_listening(startup_timeout_secs)
+        return viewer
+
+    def _wait_until_listening(self, timeout_secs: float) -> None:
+        deadline = time.monotonic() + timeout_secs
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                error = self.log_text().strip()
+                last = error.splitlines()[-1] if error else f"exit code {self.process.returncode}"
+                raise ViewerError(f"the rerun viewer did not start: {last}")
+            if not port_is_free(self.host, self.web_port) and not port_is_free(self.host, self.grpc_port):
+                return
+            time.sleep(0.1)
+        self.stop()
+        raise ViewerError(f"the rerun viewer did not listen within {timeout_secs:.0f} s")
+
+    def open_browser(self) -> bool:
+        """Open the page if this machine has a display and a browser; True if one was opened."""
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or sys.platform == "darwin"):
+            return False
+        try:
+            return webbrowser.open(self.url)
+        except webbrowser.Error:
+            return False
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.process.pid, signal.SIGTERM)
+            try:
+                self.process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.process.pid, signal.SIGKILL)
+                self.process.wait(timeout=5)
+        if self.log is not None:
+            self.log.close()
+            self.log = None
+
+    def log_text(self) -> str:
+        """What the viewer process printed so far."""
+        if self.log is None:
+            return ""
+        self.log.seek(0)
+        return self.log.read().decode(errors="replace")
+
+    def __enter__(self) -> RerunWebViewer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,126 @@
+"""The run.rrd contract (recording.md), read back with rerun's own reader from a short real run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from app.recording import SCHEMA_VERSION, PlaneBudget, RerunRecorder
+from app.robot import RobotRenderer
+from app.rrd import check_rrd, read_run
+from ppg_core.config import TrainConfig
+from ppg_core.objectives import classify_points, ppo_clip_lines
+from ppg_core.records import QueuedObserver
+from ppg_core.trainer import Trainer
+
+from .conftest import Recorder
+
+N = 400
+REQUIRED = [
+    "run/config", "run/events", "plane", "plane/points", "plane/clip/upper", "plane/clip/lower",
+    "objective/pos", "objective/neg", "objective/all",
+    "kl/k1", "kl/k3", "kl/mean_d", "kl/exact", "kl/exact_reverse", "entropy",
+    "counts/q1", "counts/q2", "counts/q3", "counts/q4", "counts/axis", "counts/clip_upper", "counts/clip_lower",
+    "epoch/return/mean", "epoch/return/min", "epoch/return/max", "epoch/length",
+    "epoch/stop_iteration", "epoch/value_loss", "epoch/explained_variance", "epoch/policy_std", "epoch/steps_per_second",
+    "robot/camera",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module", params=["ppg", "ppo"])
+def short_run(request, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp(request.param) / "run"
+    recorder = RerunRecorder(run_dir / "run.rrd", budget=PlaneBudget(first_epochs=2, every_epochs=2))
+    renderer = RobotRenderer(recorder.log_frame, every_epochs=1, frames=5)
+    seen = Recorder()
+    config = TrainConfig(
+        env="HopperBulletEnv-v0",
+        algo=request.param,
+        epochs=3,
+        steps_per_epoch=N,
+        num_envs=2,
+        max_iterations=12,
+        value_iterations=3,
+    )
+
+    class WaitForClips(Recorder):
+        def on_epoch(self, record) -> None:
+            renderer.wait_idle(60)  # the test wants every clip; a real run never waits
+
+    Trainer(config, run_dir=run_dir, observers=[seen, renderer, WaitForClips(), QueuedObserver(recorder)]).run()
+    return request.param, run_dir, seen
+
+
+def chunks_by_path(path: Path):
+    found: dict[str, list] = {}
+    for chunk in RrdReader(str(path)).stream():
+        found.setdefault(chunk.entity_path.lstrip("/"), []).append(chunk.to_record_batch())
+    return found
+
+
+def test_every_required_path_and_timeline(short_run) -> None:
+    algo, run_dir, _ = short_run
+    found = chunks_by_path(run_dir / "run.rrd")
+    for path in REQUIRED:
+        assert path in found, path
+    point_columns = set(found["plane/points"][0].schema.names)
+    assert {"update", "epoch", "iteration", "env_steps"} <= point_columns
+    assert "frame" in set(found["robot/camera"][0].schema.names)
+    config_text = str(found["run/config"][0].column("TextDocument:text").to_pylist())
+    assert f"schema version: **{SCHEMA_VERSION}**" in config_text and "HopperBulletEnv-v0" in config_text
+    assert any("AnnotationContext:context" in batch.schema.names for batch in found["plane"])
+    assert any(f"reference/{'ppo' if algo == 'ppg' else 'ppg'}/upper" in path for path in found)
+
+
+def test_snapshots_points_counts_and_classes(short_run) -> None:
+    algo, run_dir, seen = short_run
+    run = read_run(run_dir / "run.rrd")
+    # Budget: epochs 0 and 1 (first two) and 2 (every second) keep their clouds.
+    assert sorted(run.points["update"]) == [record.update for record in seen.iterations]
+    for _, row in run.points.iterrows():
+        assert row["advantage"].shape == (N,) and row["log_ratio"].shape == (N,) and row["class_id"].shape == (N,)
+        if row["iteration"] == 0:
+            assert np.all(row["log_ratio"] == 0.0)
+        upper, lower = (0.2, -0.2) if algo == "ppg" else ppo_clip_lines(0.2)
+        expected = classify_points(row["advantage"], row["log_ratio"], upper_line=upper, lower_line=lower)
+        np.testing.assert_array_equal(row["class_id"], expected)
+        np.testing.assert_allclose(row["ratio"], np.exp(row["log_ratio"]), rtol=1e-6)
+    scalars = run.scalars
+    counts = scalars[scalars["path"].str.startswith("counts/q") | (scalars["path"] == "counts/axis")]
+    totals = counts.groupby("update")["value"].sum()
+    assert len(totals) == len(seen.iterations) and np.all(totals == N)
+    k1 = run.scalar("kl/k1")
+    np.testing.assert_allclose(k1["value"], [record.stats.kl_k1 for record in seen.iterations], rtol=1e-6, atol=1e-9)
+    assert list(k1["update"]) == sorted(k1["update"]), "the update timeline is strictly increasing"
+
+
+def test_killed_run_leaves_a_file_that_replays_to_its_last_epoch(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--steps-per-epoch", "400",
+         "--num-envs", "2", "--max-iterations", "5", "--value-iterations", "3", "--epochs", "500", "--no-viewer",
+         "--no-robot", "--out", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+    )  # fmt: skip
+    progress = out / "progress.csv"
+    deadline = time.monotonic() + 120
+    while not (progress.exists() and len(progress.read_text().splitlines()) >= 4):
+        assert time.monotonic() < deadline and process.poll() is None
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    epochs_done = len(progress.read_text().splitlines()) - 1
+    check = check_rrd(out / "run.rrd")
+    run = read_run(out / "run.rrd")
+    returns = run.scalar("epoch/return/mean")
+    assert check.messages > 0
+    assert returns["epoch"].max() >= epochs_done - 2, "at most the epoch in flight is lost (flushed every epoch)"

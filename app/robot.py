@@ -131,7 +131,7 @@ class RobotRenderer(BaseObserver):
                 self.width,
                 self.height,
                 int(info.config["max_episode_steps"]),
-            ),  # fmt: skip
+            ),
             daemon=True,
             name="ppg-viz-robot-renderer",
         )

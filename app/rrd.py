@@ -71,8 +71,7 @@ def readable_path(check: RrdCheck) -> Path:
         return check.path
     with open(check.path, "rb") as source:
         data = source.read(check.whole_bytes)
-    handle = tempfile.NamedTemporaryFile(prefix=f"{check.path.stem}-whole-", suffix=".rrd", delete=False)
-    with handle:
+    with tempfile.NamedTemporaryFile(prefix=f"{check.path.stem}-whole-", suffix=".rrd", delete=False) as handle:
         handle.write(data)
     return Path(handle.name)
 

@@ -121,7 +121,7 @@ class RerunWebViewer:
             *[str(path) for path in files or []],
         ]
         # Its log goes to a file, never a pipe nobody reads (a full pipe would stall it).
-        log = tempfile.TemporaryFile()
+        log = tempfile.TemporaryFile()  # noqa: SIM115  (owned by the viewer, closed in stop())
         process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True)
         viewer = cls(host, grpc_port, web_port, process, list(files or []), log)
         viewer._wait_until_listening(startup_timeout_secs)

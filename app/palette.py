@@ -36,6 +36,6 @@ KL_COLOURS: Final[dict[str, Rgba]] = {
     "target": (90, 90, 90, 255),
 }
 CLIP_LINE: Final[Rgba] = (30, 30, 200, 255)
-CLIP_REGION: Final[Rgba] = (60, 90, 230, 40)
+CLIP_REGION: Final[Rgba] = (60, 90, 230, 70)
 REFERENCE_LINE: Final[Rgba] = (120, 120, 120, 110)
 AXIS_LINE: Final[Rgba] = (90, 90, 90, 255)

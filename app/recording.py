@@ -79,8 +79,11 @@ class PlaneBudget:
 
 def blueprint() -> rrb.Blueprint:
     """The layout: the plane big on the left, curves and the robot on the right."""
+    # The view's origin is "/" so that the flip-and-magnify transform logged at "plane" is
+    # applied (rerun draws a view in its origin's own frame, ignoring a transform there).
     plane = rrb.Spatial2DView(
-        origin="plane",
+        origin="/",
+        contents="/plane/**",
         name="advantage-policy plane (x: A-hat, y: d = log pi - log pi_old, y magnified x10)",
         background=(255, 255, 255, 255),
         visual_bounds=rrb.VisualBounds2D(
@@ -116,6 +119,8 @@ def blueprint() -> rrb.Blueprint:
     )
     return rrb.Blueprint(
         rrb.Horizontal(plane, curves, right, column_shares=[2.2, 1.4, 1.4]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="expanded"),
         rrb.TimePanel(state="expanded"),
         collapse_panels=False,
     )
@@ -130,6 +135,26 @@ def config_markdown(info: RunInfo) -> str:
         f"epochs {info.total_epochs}\n\n| hyperparameter | value |\n|---|---|\n{rows}\n\n"
         f"| package | version |\n|---|---|\n{versions}\n"
     )
+
+
+def hatch(x0: float, x1: float, y0: float, y1: float, *, spacing: float = 0.2) -> list[list[list[float]]]:
+    """Diagonal hatching of a box in raw (A, d) coordinates, 45 degrees on screen.
+
+    rerun's 2D boxes are outlines only, so a clip region is shaded with thin lines. On
+    screen y is magnified by Y_MAGNIFICATION, so a 45-degree line has dd/dA = 1 / that.
+    """
+    if x1 <= x0 or y1 <= y0:
+        return []
+    aspect = Y_MAGNIFICATION  # dA per unit of d
+    strips = []
+    offset = x0 - aspect * (y1 - y0)
+    while offset < x1:
+        low = max(y0, y0 + (x0 - offset) / aspect)
+        high = min(y1, y0 + (x1 - offset) / aspect)
+        if high > low:
+            strips.append([[offset + aspect * (low - y0), low], [offset + aspect * (high - y0), high]])
+        offset += spacing
+    return strips
 
 
 def clip_lines(rule: str, settings: Settings) -> dict[str, list[list[float]]]:
@@ -248,21 +273,24 @@ class RerunRecorder(BaseObserver):
                 recording.log(f"plane/clip/{name}", rr.Clear(recursive=False))
         if lines:
             upper, lower = lines["upper"][0][1], lines["lower"][0][1]
-            regions = [
-                [0.0, upper, X_EXTENT, max(Y_EXTENT - upper, 0.0)],
-                [-X_EXTENT, -Y_EXTENT, X_EXTENT, max(lower + Y_EXTENT, 0.0)],
-            ]
+            shading = hatch(0.0, X_EXTENT, upper, Y_EXTENT) + hatch(-X_EXTENT, 0.0, -Y_EXTENT, lower)
             recording.log(
-                "plane/clip/regions",
-                rr.Boxes2D(
-                    mins=[[x, y] for x, y, _, _ in regions],
-                    sizes=[[w, h] for _, _, w, h in regions],
-                    colors=[CLIP_REGION],
-                    radii=[-0.5],
-                    labels=["clipped: zero gradient", "clipped: zero gradient"],
-                    draw_order=[0.5],
+                "plane/clip/regions", rr.LineStrips2D(shading, colors=[CLIP_REGION], radii=[-0.75], draw_order=[0.5])
+            )
+            recording.log(
+                "plane/clip/labels",
+                rr.Points2D(
+                    [[X_EXTENT * 0.55, (upper + Y_EXTENT) / 2], [-X_EXTENT * 0.55, (lower - Y_EXTENT) / 2]],
+                    labels=["Q1 clipped: zero gradient", "Q3 clipped: zero gradient"],
+                    show_labels=True,
+                    radii=[-0.1],
+                    colors=[CLIP_LINE],
+                    draw_order=[0.6],
                 ),
             )
+        else:
+            recording.log("plane/clip/regions", rr.Clear(recursive=False))
+            recording.log("plane/clip/labels", rr.Clear(recursive=False))
         references = ["ppo"] if own == "ppg" else ["ppg"] if own == "ppo" else ["ppg", "ppo"]
         for rule in references:
             for name, strip in clip_lines(rule, settings).items():
@@ -270,8 +298,6 @@ class RerunRecorder(BaseObserver):
                     f"plane/reference/{rule}/{name}",
                     rr.LineStrips2D([strip], colors=[REFERENCE_LINE], radii=[-0.75], draw_order=[2.0]),
                 )
-        target = settings.target_kl
-        recording.log("kl/target", rr.Scalars([target if target is not None else math.nan]))
 
     @staticmethod
     def _set_time(recording: rr.RecordingStream, *, update: int, epoch: int, iteration: int, env_steps: int) -> None:
@@ -326,6 +352,8 @@ class RerunRecorder(BaseObserver):
             )  # fmt: skip
             for path, value in zip(SCALAR_PATHS, values, strict=True):
                 columns[path].append(float(value))
+        # The early-stop target, drawn as a line beside the KL estimators (NaN: no early stop).
+        columns["kl/target"] = [math.nan if r.settings.target_kl is None else r.settings.target_kl for r in records]
         for path, values in columns.items():
             recording.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=values))
         kept = [record for record in records if self.budget.keeps(record.epoch)]

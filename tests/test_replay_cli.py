@@ -1,0 +1,77 @@
+"""`ppg-viz replay` with bad input, and ports already taken."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from app.viewer import RerunWebViewer, loopback_warning, port_is_free
+
+
+def ppg_viz(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def one_line_exit_2(result: subprocess.CompletedProcess[str], fragment: str) -> None:
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ppg-viz: error: ") and fragment in lines[0], result.stderr
+
+
+def test_missing_empty_and_foreign_files(tmp_path: Path) -> None:
+    one_line_exit_2(ppg_viz("replay", str(tmp_path / "nope.rrd"), "--no-open"), "no such file")
+    empty = tmp_path / "empty.rrd"
+    empty.write_bytes(b"")
+    one_line_exit_2(ppg_viz("replay", str(empty), "--no-open"), "is empty")
+    foreign = tmp_path / "notes.rrd"
+    foreign.write_text("just some text")
+    one_line_exit_2(ppg_viz("replay", str(foreign), "--no-open"), "not a rerun .rrd")
+    one_line_exit_2(ppg_viz("replay", str(tmp_path), "--no-open"), "is a folder")
+    assert foreign.read_text() == "just some text"
+
+
+def test_truncated_file_replays_what_it_can_and_says_what_was_cut(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    done = ppg_viz("train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "2", "--steps-per-epoch", "400", "--num-envs", "2",
+                   "--no-viewer", "--no-robot", "--out", str(run))  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    data = (run / "run.rrd").read_bytes()
+    cut = tmp_path / "cut.rrd"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    result = ppg_viz("replay", str(cut), "--no-open", "--serve-secs", "1", "--port", "39876", "--web-port", "39090")
+    assert result.returncode == 0, result.stderr
+    assert "is cut after" in result.stderr and "replaying those" in result.stderr
+    assert "http://127.0.0.1:39090/" in result.stdout
+
+
+def test_taken_port_moves_to_the_next_free_one() -> None:
+    with socket.socket() as blocker:
+        blocker.bind(("127.0.0.1", 0))
+        blocker.listen()
+        taken = blocker.getsockname()[1]
+        with RerunWebViewer.start(grpc_port=taken, web_port=taken + 1) as viewer:
+            assert viewer.grpc_port != taken and viewer.grpc_port > taken
+            assert not port_is_free("127.0.0.1", viewer.web_port)
+            assert viewer.url.startswith(f"http://127.0.0.1:{viewer.web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{viewer.grpc_port}")
+        assert port_is_free("127.0.0.1", viewer.web_port), "the port is freed on stop"
+
+
+def test_binding_beyond_loopback_warns() -> None:
+    assert loopback_warning("127.0.0.1") is None
+    warning = loopback_warning("0.0.0.0")
+    assert warning is not None and "anyone who can reach" in warning
+
+
+@pytest.mark.skipif(shutil.which("rerun") is None and not Path(sys.executable).with_name("rerun").exists(), reason="no rerun CLI")
+def test_the_stock_rerun_cli_reads_our_file(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    assert ppg_viz("train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "1", "--steps-per-epoch", "400", "--num-envs", "2",
+                   "--no-viewer", "--no-robot", "--out", str(run)).returncode == 0  # fmt: skip
+    rerun = str(Path(sys.executable).with_name("rerun"))
+    result = subprocess.run([rerun, "rrd", "stats", str(run / "run.rrd")], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr

@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 # an unpinned torch pulls a multi-GB CUDA build.
 TORCH := torch==2.13.0
 
-.PHONY: train test setup bench
+.PHONY: train test setup bench chromium
 
 $(BIN)/ppg-viz: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,10 +20,15 @@ setup: $(BIN)/ppg-viz
 train: setup
 	$(BIN)/ppg-viz train --env AntBulletEnv-v0 $(ARGS)
 
-test: setup
+# The browser tests drive Debian's Chromium (Playwright cannot download browsers here).
+chromium:
+	@command -v chromium >/dev/null || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
+
+test: setup chromium
 	$(BIN)/ruff check .
 	$(BIN)/pytest
 
 bench: setup
 	$(BIN)/pip install --quiet -e '.[bench]'
 	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0
+	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --robot-every 2

@@ -29,7 +29,7 @@ from app.palette import (
     OBJECTIVE_COLOURS,
     REFERENCE_LINE,
 )
-from ppg_core.objectives import PointClass, classify_points, clip_rule_of, clip_thresholds, ppo_clip_lines
+from ppg_core.objectives import PointClass, classify_points, clip_rule_of, clip_thresholds
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo, Settings
 
 SCHEMA_VERSION = 1
@@ -163,6 +163,14 @@ def clip_lines(rule: str, settings: Settings) -> dict[str, list[list[float]]]:
         return {}
     upper, lower = clip_thresholds(rule, upper=settings.upper, lower=settings.lower, clip_ratio=settings.clip_ratio)  # type: ignore[arg-type]
     return {"upper": [[0.0, upper], [X_EXTENT, upper]], "lower": [[-X_EXTENT, lower], [0.0, lower]]}
+
+
+def time_columns(records: list[IterationRecord]) -> list[rr.TimeColumn]:
+    """The four snapshot timelines of a batch of records, for ``send_columns``."""
+    return [
+        rr.TimeColumn(name, sequence=[getattr(record, name) for record in records])
+        for name in ("update", "epoch", "iteration", "env_steps")
+    ]
 
 
 class RerunRecorder(BaseObserver):
@@ -331,12 +339,7 @@ class RerunRecorder(BaseObserver):
                 env_steps=records[0].env_steps,
             )
             self._log_clip(recording, last.settings)
-        times = [
-            rr.TimeColumn("update", sequence=[record.update for record in records]),
-            rr.TimeColumn("epoch", sequence=[record.epoch for record in records]),
-            rr.TimeColumn("iteration", sequence=[record.iteration for record in records]),
-            rr.TimeColumn("env_steps", sequence=[record.env_steps for record in records]),
-        ]
+        times = time_columns(records)
         own = clip_rule_of(self._algo)  # type: ignore[arg-type]
         columns = {path: [] for path in SCALAR_PATHS}
         for record in records:
@@ -382,12 +385,7 @@ class RerunRecorder(BaseObserver):
             class_ids.append(classify_points(advantages, d, upper_line=upper, lower_line=lower).astype(np.uint16))
             ratios.append(np.exp(d))
             lengths.append(d.shape[0])
-        times = [
-            rr.TimeColumn("update", sequence=[record.update for record in records]),
-            rr.TimeColumn("epoch", sequence=[record.epoch for record in records]),
-            rr.TimeColumn("iteration", sequence=[record.iteration for record in records]),
-            rr.TimeColumn("env_steps", sequence=[record.env_steps for record in records]),
-        ]
+        times = time_columns(records)
         points = rr.Points2D.columns(
             positions=np.concatenate(positions),
             class_ids=np.concatenate(class_ids),
@@ -468,4 +466,4 @@ class RerunRecorder(BaseObserver):
             self.recording = None
 
 
-__all__ = ["SCHEMA_VERSION", "PlaneBudget", "RerunRecorder", "blueprint", "ppo_clip_lines"]
+__all__ = ["SCHEMA_VERSION", "PlaneBudget", "RerunRecorder", "blueprint"]

@@ -58,7 +58,9 @@ def main() -> None:
     for _ in range(args.rounds):
         on.append(run(config, live=True, robot_every=args.robot_every, robot_frames=args.robot_frames))
         off.append(run(config, live=False, robot_every=args.robot_every, robot_frames=args.robot_frames))
-    print(f"env {args.env}, {args.epochs} epochs per run, {args.rounds} rounds, robot clip every {args.robot_every} epochs")
+    print(
+        f"env {args.env}, {args.epochs} epochs per run, {args.rounds} rounds, robot clip every {args.robot_every} epochs"
+    )
     print(f"live view + robot : {statistics.fmean(on):7.0f} steps/s  (runs: {', '.join(f'{v:.0f}' for v in on)})")
     print(f"--no-viewer       : {statistics.fmean(off):7.0f} steps/s  (runs: {', '.join(f'{v:.0f}' for v in off)})")
     print(f"ratio             : {statistics.fmean(on) / statistics.fmean(off):.3f}")

@@ -110,11 +110,6 @@ class TrainConfig:
         return 1 if self.algo == "vpg" else 80
 
     @property
-    def uses_early_stop(self) -> bool:
-        """Algorithm 1, line 10: the KL early stop applies to everything but VPG."""
-        return self.algo != "vpg" and self.target_kl is not None
-
-    @property
     def steps_per_env(self) -> int:
         return self.steps_per_epoch // self.num_envs
 

@@ -54,8 +54,10 @@ class Control:
 
     - :meth:`pause` stops the trainer at its next boundary (between policy iterations, or
       before the next roll-out); :meth:`resume` lets it go on.
-    - :meth:`step_iteration` and :meth:`step_epoch`, while paused, run one policy iteration
-      or up to the next epoch boundary, then pause again.
+    - :meth:`step_iteration`, while paused, moves one snapshot on: one policy step and the
+      snapshot after it (or, before an epoch, the roll-out and its snapshot 0), then pauses.
+    - :meth:`step_epoch`, while paused, runs to the end of the current epoch, or a whole
+      epoch when paused before one, then pauses.
     - :meth:`update` queues new settings; the trainer applies them before the next epoch.
     - :meth:`stop` ends the run cleanly at the next boundary (the last epoch is kept).
     """
@@ -84,7 +86,7 @@ class Control:
             self._condition.notify_all()
 
     def step_iteration(self) -> None:
-        """While paused, run one policy iteration (or the next roll-out if at an epoch boundary)."""
+        """While paused, move on by one snapshot, then pause again."""
         with self._condition:
             self._paused = True
             self._grant = "iteration"

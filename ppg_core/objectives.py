@@ -265,6 +265,18 @@ class PlaneCounts:
     ppo_clip_lower: int
     """Points PPO's rule clips (``A < 0, d < log(1 - eps)``)."""
 
+    @property
+    def total(self) -> int:
+        return self.q1 + self.q2 + self.q3 + self.q4 + self.axis
+
+    def clipped(self, rule: ClipRule) -> tuple[int, int]:
+        """``(upper, lower)`` clipped counts under a rule; ``(0, 0)`` for no clipping."""
+        if rule == "ppg":
+            return self.ppg_clip_upper, self.ppg_clip_lower
+        if rule == "ppo":
+            return self.ppo_clip_upper, self.ppo_clip_lower
+        return 0, 0
+
 
 def plane_counts(
     adv: torch.Tensor, log_ratio: torch.Tensor, *, upper: float, lower: float, clip_ratio: float

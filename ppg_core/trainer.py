@@ -322,14 +322,8 @@ class Trainer:
         return rollout.last_observations
 
     def _clip_fraction(self, stats: PlaneStatistics) -> float:
-        rule = clip_rule_of(self.config.algo)
-        counts = stats.counts
-        clipped = {
-            "ppg": counts.ppg_clip_upper + counts.ppg_clip_lower,
-            "ppo": counts.ppo_clip_upper + counts.ppo_clip_lower,
-        }
-        total = counts.q1 + counts.q2 + counts.q3 + counts.q4 + counts.axis
-        return clipped.get(rule, 0) / total
+        upper, lower = stats.counts.clipped(clip_rule_of(self.config.algo))
+        return (upper + lower) / stats.counts.total
 
     def _prepare(self, rollout: Rollout) -> _Batch:
         """Lines 5-6: values, GAE advantages (normalised) and rewards-to-go; pi_old's log-probs."""

@@ -57,7 +57,9 @@ def test_taken_port_moves_to_the_next_free_one() -> None:
         with RerunWebViewer.start(grpc_port=taken, web_port=taken + 1) as viewer:
             assert viewer.grpc_port != taken and viewer.grpc_port > taken
             assert not port_is_free("127.0.0.1", viewer.web_port)
-            assert viewer.url.startswith(f"http://127.0.0.1:{viewer.web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{viewer.grpc_port}")
+            assert viewer.url.startswith(
+                f"http://127.0.0.1:{viewer.web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{viewer.grpc_port}"
+            )
         assert port_is_free("127.0.0.1", viewer.web_port), "the port is freed on stop"
 
 
@@ -67,7 +69,9 @@ def test_binding_beyond_loopback_warns() -> None:
     assert warning is not None and "anyone who can reach" in warning
 
 
-@pytest.mark.skipif(shutil.which("rerun") is None and not Path(sys.executable).with_name("rerun").exists(), reason="no rerun CLI")
+@pytest.mark.skipif(
+    shutil.which("rerun") is None and not Path(sys.executable).with_name("rerun").exists(), reason="no rerun CLI"
+)
 def test_the_stock_rerun_cli_reads_our_file(tmp_path: Path) -> None:
     run = tmp_path / "run"
     assert ppg_viz("train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "1", "--steps-per-epoch", "400", "--num-envs", "2",

@@ -89,7 +89,7 @@ def parse_train(args: Sequence[str]) -> TrainCommand:
             saved = RunFiles.read_config(resume)
         except ConfigError as error:
             fail(str(error))
-        default = TrainCommand(config=dataclasses.replace(saved, resume=resume, out=resume))
+        default = TrainCommand(config=dataclasses.replace(saved, resume=resume, out=resume), serve=ServeOptions())
     command = tyro.cli(TrainCommand, args=list(args), default=default, prog="ppg-viz train")
     if resume is not None:
         saved_config = default.config if default is not None else command.config

@@ -20,6 +20,9 @@ import pandas as pd
 MAGIC = b"RRF2"
 FILE_HEADER_BYTES = 12
 MESSAGE_HEADER_BYTES = 16
+FOOTER_TRAILER_BYTES = 32
+"""A closed file ends with a fixed trailer after its last message, ending in ``RRF2FOOT`` + u32."""
+FOOTER_MARKER = b"RRF2FOOT"
 
 
 class RrdError(ValueError):
@@ -60,6 +63,10 @@ def check_rrd(path: Path) -> RrdCheck:
                 break
             position += MESSAGE_HEADER_BYTES + length
             messages += 1
+        if size - position == FOOTER_TRAILER_BYTES:
+            handle.seek(position)
+            if FOOTER_MARKER in handle.read(FOOTER_TRAILER_BYTES):
+                position = size  # a properly closed file: nothing is cut
     if messages == 0:
         raise RrdError(f"{path} holds no whole message (cut after {size} bytes): nothing to replay")
     return RrdCheck(path, size, position, messages)

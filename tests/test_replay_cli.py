@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from app.rrd import check_rrd
 from app.viewer import RerunWebViewer, loopback_warning, port_is_free
 
 
@@ -40,6 +41,7 @@ def test_truncated_file_replays_what_it_can_and_says_what_was_cut(tmp_path: Path
     done = ppg_viz("train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "2", "--steps-per-epoch", "400", "--num-envs", "2",
                    "--no-viewer", "--no-robot", "--out", str(run))  # fmt: skip
     assert done.returncode == 0, done.stderr
+    assert not check_rrd(run / "run.rrd").truncated, "a closed file is whole"
     data = (run / "run.rrd").read_bytes()
     cut = tmp_path / "cut.rrd"
     cut.write_bytes(data[: len(data) * 2 // 3])

@@ -69,6 +69,17 @@ def loopback_warning(host: str) -> str | None:
     return f"warning: --host {host} is not loopback: anyone who can reach ports on this machine can watch the run"
 
 
+def _group_alive(group: int, leader: subprocess.Popen[bytes]) -> bool:
+    leader.poll()  # reap the leader so that it does not linger as a zombie
+    try:
+        os.killpg(group, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 @dataclass
 class RerunWebViewer:
     """A running ``rerun --serve-web``: a gRPC server (``grpc_port``) and the web viewer page (``web_port``)."""
@@ -150,15 +161,19 @@ class RerunWebViewer:
             return False
 
     def stop(self) -> None:
-        if self.process.poll() is None:
+        """Stop the whole process group (the console script and the native viewer under it)
+        and wait until every member is gone, so the ports are free when this returns."""
+        group = self.process.pid
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(group, signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and _group_alive(group, self.process):
+            time.sleep(0.05)
+        if _group_alive(group, self.process):
             with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.process.pid, signal.SIGTERM)
-            try:
-                self.process.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(self.process.pid, signal.SIGKILL)
-                self.process.wait(timeout=5)
+                os.killpg(group, signal.SIGKILL)
+            while _group_alive(group, self.process):
+                time.sleep(0.05)
         if self.log is not None:
             self.log.close()
             self.log = None

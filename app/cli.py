@@ -55,6 +55,10 @@ class TrainCommand:
     """... and of every k-th epoch after (every scalar of every snapshot is always kept)."""
     plane_max_points: int | None = None
     """Keep at most this many points per snapshot (an even subsample). Default: all."""
+    control_room: bool = True
+    """Serve the viser control room (pause, step, steer the bounds) beside rerun's view (--no-control-room not to)."""
+    control_port: int = 8080
+    """The control room's port (the next free one above it if taken)."""
     robot: bool = True
     """Render clips of the current policy into the robot panel (--no-robot not to)."""
     robot_every: int = 10
@@ -148,6 +152,12 @@ def train(args: Sequence[str]) -> int:
     recorder = RerunRecorder(run_dir / "run.rrd", grpc_url=viewer.grpc_url if viewer else None, budget=budget)
     control = Control()
     observers: list = [TerminalProgress()]
+    room = None
+    if command.control_room:
+        from app.control_room import ControlRoom
+
+        room = ControlRoom(control, host=command.serve.host, port=command.control_port)
+        observers.append(room)
     if command.robot:
         observers.append(
             RobotRenderer(recorder.log_frame, every_epochs=command.robot_every, frames=command.robot_frames)
@@ -158,6 +168,8 @@ def train(args: Sequence[str]) -> int:
     except ConfigError as error:
         if viewer:
             viewer.stop()
+        if room:
+            room.stop()
         fail(str(error))
     if viewer:
         if (viewer.grpc_port, viewer.web_port) != (command.serve.port, command.serve.web_port):
@@ -167,6 +179,8 @@ def train(args: Sequence[str]) -> int:
         print(f"live view: {viewer.url}", flush=True)
         if command.serve.open:
             viewer.open_browser()
+    if room:
+        print(f"control room: {room.url}", flush=True)
 
     def stop_on_signal(signum: int, frame: FrameType | None) -> None:
         raise KeyboardInterrupt
@@ -182,6 +196,8 @@ def train(args: Sequence[str]) -> int:
         )
         if viewer:
             viewer.stop()
+        if room:
+            room.stop()
         return EXIT_INTERRUPTED
     if viewer and sys.stdin.isatty() and result.status == "finished":
         print(f"training done; the view stays at {viewer.url} until Ctrl-C", flush=True)
@@ -190,6 +206,8 @@ def train(args: Sequence[str]) -> int:
                 time.sleep(0.5)
     if viewer:
         viewer.stop()
+    if room:
+        room.stop()
     if result.status == "non_finite":
         fail(
             f"stopped at epoch {result.epochs_done}: {result.reason}; the last good checkpoint is {run_dir}/checkpoints/last.pt "

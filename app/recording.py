@@ -182,15 +182,22 @@ class RerunRecorder(BaseObserver):
         *,
         grpc_url: str | None = None,
         budget: PlaneBudget | None = None,
-        batch_secs: float = 0.25,
+        points_batch_secs: float = 0.5,
+        scalars_batch_secs: float = 5.0,
     ) -> None:
         self.rrd_path = rrd_path
         self.grpc_url = grpc_url
         self.budget = budget if budget is not None else PlaneBudget()
-        self.batch_secs = batch_secs
+        # Each send is a chunk per entity with its own schema: batching the 17 scalar paths
+        # per epoch (or every few seconds) rather than per 0.25 s shrank a 1M-step file from
+        # 47.8 MB to what the README quotes. Points go out more often, for the live view.
+        self.points_batch_secs = points_batch_secs
+        self.scalars_batch_secs = scalars_batch_secs
         self.recording: rr.RecordingStream | None = None
         self._pending: list[IterationRecord] = []
         self._pending_since = 0.0
+        self._pending_points: list[IterationRecord] = []
+        self._pending_points_since = 0.0
         self._settings: Settings | None = None
         self._algo = "ppg"
         self._last_update = 0
@@ -317,28 +324,46 @@ class RerunRecorder(BaseObserver):
     # ---- per snapshot ----------------------------------------------------------------------
 
     def on_iteration(self, record: IterationRecord) -> None:
+        if self.recording is None:
+            return
+        if record.settings != self._settings:  # new bounds apply from an epoch's first snapshot
+            self._set_time(
+                self.recording,
+                update=record.update,
+                epoch=record.epoch,
+                iteration=record.iteration,
+                env_steps=record.env_steps,
+            )
+            self._log_clip(self.recording, record.settings)
+        now = time.monotonic()
         if not self._pending:
-            self._pending_since = time.monotonic()
+            self._pending_since = now
         self._pending.append(record)
-        if record.final or time.monotonic() - self._pending_since >= self.batch_secs:
-            self._flush_snapshots()
+        if self.budget.keeps(record.epoch):
+            if not self._pending_points:
+                self._pending_points_since = now
+            self._pending_points.append(record)
+            if record.final or now - self._pending_points_since >= self.points_batch_secs:
+                self._flush_points()
+        if record.final or now - self._pending_since >= self.scalars_batch_secs:
+            self._flush_scalars()
 
     def _flush_snapshots(self) -> None:
+        self._flush_points()
+        self._flush_scalars()
+
+    def _flush_points(self) -> None:
+        records, self._pending_points = self._pending_points, []
+        if records and self.recording is not None:
+            self._log_points(self.recording, records)
+
+    def _flush_scalars(self) -> None:
         records, self._pending = self._pending, []
         if not records or self.recording is None:
             return
         recording = self.recording
         last = records[-1]
         self._last_update, self._last_env_steps = last.update, last.env_steps
-        if last.settings != self._settings:
-            self._set_time(
-                recording,
-                update=records[0].update,
-                epoch=records[0].epoch,
-                iteration=records[0].iteration,
-                env_steps=records[0].env_steps,
-            )
-            self._log_clip(recording, last.settings)
         times = time_columns(records)
         own = clip_rule_of(self._algo)  # type: ignore[arg-type]
         columns = {path: [] for path in SCALAR_PATHS}
@@ -359,9 +384,6 @@ class RerunRecorder(BaseObserver):
         columns["kl/target"] = [math.nan if r.settings.target_kl is None else r.settings.target_kl for r in records]
         for path, values in columns.items():
             recording.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=values))
-        kept = [record for record in records if self.budget.keeps(record.epoch)]
-        if kept:
-            self._log_points(recording, kept)
 
     def _subsample(self, count: int) -> np.ndarray | None:
         limit = self.budget.max_points

@@ -135,3 +135,54 @@ def test_replay_of_a_saved_file(tmp_path: Path) -> None:
     finally:
         stop(process)
     assert_shows_the_plane(image)
+
+
+CONTROL_URL = re.compile(r"control room: (http://127\.0\.0\.1:\d+/)")
+
+
+def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> None:
+    from playwright.sync_api import expect, sync_playwright
+
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "400",
+         "--steps-per-epoch", "400", "--num-envs", "2", "--no-viewer", "--no-robot", "--control-port", "18181",
+         "--out", str(tmp_path / "run")],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        assert process.stdout is not None
+        url = None
+        deadline = time.monotonic() + 90
+        while url is None and time.monotonic() < deadline:
+            match = CONTROL_URL.search(process.stdout.readline())
+            url = match.group(1) if match else None
+        assert url is not None, "no control room URL printed"
+        ARTIFACTS.mkdir(exist_ok=True)
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
+            first, second = browser.new_page(viewport={"width": 1400, "height": 1000}), browser.new_page()
+            first.goto(url)
+            second.goto(url)
+            expect(first.get_by_text("InvertedPendulumBulletEnv-v0").first).to_be_visible(timeout=60_000)
+            expect(first.get_by_text("clipped upper").first).to_be_visible(timeout=60_000)
+            first.locator("canvas").first.wait_for(timeout=30_000)
+            # A bound of the wrong sign is refused in the page, and nothing is applied.
+            # viser breaks "u_b" with a <wbr>: find the innermost element holding the label text.
+            label = "u_b (PPG upper bound"
+            field = first.locator(
+                f"xpath=//*[contains(., '{label}') and not(*[contains(., '{label}')])]/following::input[1]"
+            )
+            field.fill("-0.5")
+            field.press("Enter")
+            first.get_by_role("button", name="apply").click()
+            expect(first.get_by_text("refused, nothing changed").first).to_be_visible(timeout=15_000)
+            # Pausing in one browser shows in the other.
+            first.get_by_role("button", name="pause").click()
+            expect(second.get_by_text("status: paused").first).to_be_visible(timeout=15_000)
+            first.screenshot(path=str(ARTIFACTS / "control_room.png"), full_page=True)
+            browser.close()
+        assert process.poll() is None, "the run goes on after a refused value"
+    finally:
+        stop(process)
+    events = (tmp_path / "run" / "events.jsonl").read_text() if (tmp_path / "run" / "events.jsonl").exists() else ""
+    assert '"kind": "control"' not in events, "the refused bound was never applied"

@@ -77,20 +77,39 @@ class PlaneBudget:
         return epoch < self.first_epochs or epoch % self.every_epochs == 0
 
 
-def blueprint() -> rrb.Blueprint:
-    """The layout: the plane big on the left, curves and the robot on the right."""
-    # The view's origin is "/" so that the flip-and-magnify transform logged at "plane" is
+def blueprint(*, timeline: str = "update", active_plane_tab: int = 0) -> rrb.Blueprint:
+    """The layout: the plane big on the left, curves and the robot on the right.
+
+    The plane has two tabs. "snapshot" shows the snapshot at the time cursor: play the
+    ``update`` timeline to animate the run. "whole epoch" shows, on the ``epoch`` timeline,
+    every iteration of the epoch at the cursor at once (a range query over that epoch),
+    so selecting an epoch shows how its cloud spread iteration by iteration.
+    """
+    # The views' origin is "/" so that the flip-and-magnify transform logged at "plane" is
     # applied (rerun draws a view in its origin's own frame, ignoring a transform there).
-    plane = rrb.Spatial2DView(
+    bounds = rrb.VisualBounds2D(
+        x_range=[-X_EXTENT - 0.3, X_EXTENT + 0.3],
+        y_range=[-(Y_EXTENT + 0.05) * Y_MAGNIFICATION, (Y_EXTENT + 0.05) * Y_MAGNIFICATION],
+    )
+    snapshot = rrb.Spatial2DView(
         origin="/",
         contents="/plane/**",
-        name="advantage-policy plane (x: A-hat, y: d = log pi - log pi_old, y magnified x10)",
+        name="snapshot: x = A-hat, y = d = log pi - log pi_old (y x10)",
         background=(255, 255, 255, 255),
-        visual_bounds=rrb.VisualBounds2D(
-            x_range=[-X_EXTENT - 0.3, X_EXTENT + 0.3],
-            y_range=[-(Y_EXTENT + 0.05) * Y_MAGNIFICATION, (Y_EXTENT + 0.05) * Y_MAGNIFICATION],
-        ),
+        visual_bounds=bounds,
     )
+    this_epoch = rrb.VisibleTimeRange(
+        "epoch", start=rrb.TimeRangeBoundary.cursor_relative(seq=0), end=rrb.TimeRangeBoundary.cursor_relative(seq=0)
+    )
+    whole_epoch = rrb.Spatial2DView(
+        origin="/",
+        contents=["/plane/points", "/plane/axes/**"],
+        name="whole epoch: every iteration of the selected epoch (epoch timeline)",
+        background=(255, 255, 255, 255),
+        visual_bounds=bounds,
+        time_ranges=[this_epoch],
+    )
+    plane = rrb.Tabs(snapshot, whole_epoch, active_tab=active_plane_tab)
     curves = rrb.Vertical(
         rrb.TimeSeriesView(origin="objective", name="objective: L_pos (green), L_neg (blue), L (red)"),
         rrb.TimeSeriesView(origin="kl", name="KL estimators and the early-stop target"),
@@ -121,7 +140,7 @@ def blueprint() -> rrb.Blueprint:
         rrb.Horizontal(plane, curves, right, column_shares=[2.2, 1.4, 1.4]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="expanded"),
-        rrb.TimePanel(state="expanded"),
+        rrb.TimePanel(state="expanded", timeline=timeline),
         collapse_panels=False,
     )
 

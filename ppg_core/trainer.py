@@ -194,8 +194,8 @@ class Trainer:
 
     # ---- telling observers -----------------------------------------------------------------
 
-    def _event(self, kind: EventKind, message: str, iteration: int = 0) -> None:
-        event = EventRecord(self.update, self.epoch, iteration, kind, message)
+    def _event(self, kind: EventKind, message: str, iteration: int = 0, *, epoch: int | None = None) -> None:
+        event = EventRecord(self.update, self.epoch if epoch is None else epoch, iteration, kind, message)
         self.files.append_event(event)
         for observer in self.observers:
             observer.on_event(event)
@@ -315,7 +315,9 @@ class Trainer:
         path = self.files.save_checkpoint(self._state(), epoch=self.epoch, keep_numbered=numbered)
         if numbered:
             self._event(
-                "checkpoint", f"saved {path.parent.name}/epoch_{self.epoch:05d}.pt after epoch {self.epoch - 1}"
+                "checkpoint",
+                f"saved {path.parent.name}/epoch_{self.epoch:05d}.pt after epoch {self.epoch - 1}",
+                epoch=self.epoch - 1,
             )
         for observer in self.observers:
             observer.on_epoch(record)

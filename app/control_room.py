@@ -84,7 +84,7 @@ class ControlRoom(BaseObserver):
 
     def _build(self) -> None:
         gui = self.server.gui
-        gui.configure_theme(control_layout="fixed", control_width="large", show_logo=False)
+        gui.configure_theme(control_width="large", show_logo=False)
         self.title = gui.add_markdown("## ppg-viz control room\nwaiting for the run to start ...")
         self.status = gui.add_markdown("**status:** starting")
         series = [uplot.Series(label="A-hat")]

@@ -1,0 +1,72 @@
+"""The viser control room without a browser: its port, its refusals, its plane data."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+
+from app.control_room import ControlRoom, plane_series, wait_for_port_free
+from app.viewer import port_is_free
+from ppg_core.config import TrainConfig
+from ppg_core.control import Control
+from ppg_core.objectives import PointClass
+from ppg_core.trainer import settings_from
+
+from .conftest import Recorder
+
+
+def test_starts_on_a_free_port_and_frees_it_on_stop() -> None:
+    with socket.socket() as blocker:
+        blocker.bind(("127.0.0.1", 0))
+        blocker.listen()
+        taken = blocker.getsockname()[1]
+        room = ControlRoom(Control(), port=taken)
+        try:
+            assert room.port != taken and not port_is_free("127.0.0.1", room.port)
+            assert room.url == f"http://127.0.0.1:{room.port}/"
+        finally:
+            room.stop()
+        assert wait_for_port_free("127.0.0.1", room.port)
+
+
+def test_bad_values_are_refused_with_a_message_and_never_queued() -> None:
+    control = Control()
+    control.attach(settings_from(TrainConfig()))
+    room = ControlRoom(control, port=18500)
+    try:
+        cases = [("upper_input", "-0.1", "must be > 0"), ("lower_input", "0.3", "must be < 0"), ("target_kl_input", "0", "target KL"),
+                 ("upper_input", "abc", "not a number"), ("pi_lr_input", "5", "learning rate"), ("iterations_input", "2.5", "whole number")]  # fmt: skip
+        for field, text, fragment in cases:
+            good = getattr(room, field).value
+            getattr(room, field).value = text
+            assert room.apply_settings() is False
+            assert "refused, nothing changed" in room.message.content and fragment in room.message.content
+            getattr(room, field).value = good
+        assert control.take_settings(settings_from(TrainConfig())) is None, "nothing was queued"
+        room.upper_input.value = "0.3"
+        assert room.apply_settings() is True
+        applied = control.take_settings(settings_from(TrainConfig()))
+        assert applied is not None and applied.upper == 0.3
+    finally:
+        room.stop()
+
+
+def test_plane_series_match_the_classes_of_the_recording(tmp_path) -> None:
+    from ppg_core.trainer import Trainer
+
+    recorder = Recorder()
+    config = TrainConfig(
+        env="InvertedPendulumBulletEnv-v0", epochs=1, steps_per_epoch=400, num_envs=2, num_workers=1, max_iterations=8
+    )
+    Trainer(config, run_dir=tmp_path / "run", observers=[recorder]).run()
+    record = recorder.iterations[-1]
+    data, class_ids = plane_series(record, "ppg")
+    x = data[0]
+    assert np.all(np.diff(x) >= 0), "uPlot needs x ascending"
+    counts = record.stats.counts
+    by_class = {class_id: int(np.isfinite(column).sum()) for class_id, column in zip(class_ids, data[1:8], strict=True)}
+    assert by_class[PointClass.Q1] + by_class[PointClass.Q1_CLIPPED] == counts.q1
+    assert by_class[PointClass.Q1_CLIPPED] == counts.ppg_clip_upper
+    assert by_class[PointClass.Q3_CLIPPED] == counts.ppg_clip_lower
+    assert sum(by_class.values()) == 400

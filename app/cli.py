@@ -15,13 +15,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 import tyro
 
 from ppg_core.config import ConfigError, TrainConfig
 from ppg_core.envs import EnvError, check_env_id
 from ppg_core.run_files import RunFiles, default_run_dir
+
+if TYPE_CHECKING:
+    from app.viewer import RerunWebViewer
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -65,6 +68,33 @@ class TrainCommand:
     """Render a clip every this many epochs."""
     robot_frames: int = 100
     """Frames per clip (fewer if the episode ends first)."""
+
+
+def raise_keyboard_interrupt(signum: int, frame: FrameType | None) -> None:
+    """SIGTERM ends a command like Ctrl-C does: cleanly, keeping the last epoch."""
+    raise KeyboardInterrupt
+
+
+def start_viewer(serve: ServeOptions, *, files: list[Path] | None = None, hint: str = "") -> RerunWebViewer:
+    """Start rerun's web viewer where ``serve`` says, saying so when it is not loopback."""
+    from app.viewer import RerunWebViewer, ViewerError, loopback_warning
+
+    warning = loopback_warning(serve.host)
+    if warning:
+        print(warning, file=sys.stderr)
+    try:
+        return RerunWebViewer.start(host=serve.host, grpc_port=serve.port, web_port=serve.web_port, files=files)
+    except ViewerError as error:
+        fail(f"{error}{hint}")
+
+
+def announce_viewer(viewer: RerunWebViewer, serve: ServeOptions, what: str) -> None:
+    """Print the page (and any port that moved), and open a browser unless told not to."""
+    if (viewer.grpc_port, viewer.web_port) != (serve.port, serve.web_port):
+        print(f"ports {serve.port}/{serve.web_port} were taken: using {viewer.grpc_port}/{viewer.web_port}")
+    print(f"{what}: {viewer.url}", flush=True)
+    if serve.open:
+        viewer.open_browser()
 
 
 def fail(message: str) -> NoReturn:
@@ -132,22 +162,11 @@ def train(args: Sequence[str]) -> int:
     from app.progress import TerminalProgress
     from app.recording import PlaneBudget, RerunRecorder
     from app.robot import RobotRenderer
-    from app.viewer import RerunWebViewer, ViewerError, loopback_warning
     from ppg_core.control import Control
     from ppg_core.records import QueuedObserver
     from ppg_core.trainer import Trainer
 
-    viewer = None
-    if command.viewer:
-        warning = loopback_warning(command.serve.host)
-        if warning:
-            print(warning, file=sys.stderr)
-        try:
-            viewer = RerunWebViewer.start(
-                host=command.serve.host, grpc_port=command.serve.port, web_port=command.serve.web_port
-            )
-        except ViewerError as error:
-            fail(f"{error} (train without it: --no-viewer)")
+    viewer = start_viewer(command.serve, hint=" (train without it: --no-viewer)") if command.viewer else None
     budget = PlaneBudget(command.plane_first_epochs, command.plane_every, command.plane_max_points)
     recorder = RerunRecorder(run_dir / "run.rrd", grpc_url=viewer.grpc_url if viewer else None, budget=budget)
     control = Control()
@@ -172,20 +191,11 @@ def train(args: Sequence[str]) -> int:
             room.stop()
         fail(str(error))
     if viewer:
-        if (viewer.grpc_port, viewer.web_port) != (command.serve.port, command.serve.web_port):
-            print(
-                f"ports {command.serve.port}/{command.serve.web_port} were taken: using {viewer.grpc_port}/{viewer.web_port}"
-            )
-        print(f"live view: {viewer.url}", flush=True)
-        if command.serve.open:
-            viewer.open_browser()
+        announce_viewer(viewer, command.serve, "live view")
     if room:
         print(f"control room: {room.url}", flush=True)
 
-    def stop_on_signal(signum: int, frame: FrameType | None) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, stop_on_signal)
+    signal.signal(signal.SIGTERM, raise_keyboard_interrupt)
     try:
         result = trainer.run()
     except KeyboardInterrupt:
@@ -233,7 +243,6 @@ class ReplayCommand:
 def replay(args: Sequence[str]) -> int:
     command = tyro.cli(ReplayCommand, args=list(args), prog="ppg-viz replay")
     from app.rrd import RrdError, check_rrd, readable_path
-    from app.viewer import RerunWebViewer, ViewerError, loopback_warning
 
     if not command.files:
         fail("give at least one .rrd file: ppg-viz replay runs/<run>/run.rrd")
@@ -250,27 +259,9 @@ def replay(args: Sequence[str]) -> int:
                 file=sys.stderr,
             )
         paths.append(readable_path(check))
-    warning = loopback_warning(command.serve.host)
-    if warning:
-        print(warning, file=sys.stderr)
-    try:
-        viewer = RerunWebViewer.start(
-            host=command.serve.host, grpc_port=command.serve.port, web_port=command.serve.web_port, files=paths
-        )
-    except ViewerError as error:
-        fail(str(error))
-    if (viewer.grpc_port, viewer.web_port) != (command.serve.port, command.serve.web_port):
-        print(
-            f"ports {command.serve.port}/{command.serve.web_port} were taken: using {viewer.grpc_port}/{viewer.web_port}"
-        )
-    print(f"replaying {len(paths)} file(s): {viewer.url}", flush=True)
-    if command.serve.open:
-        viewer.open_browser()
-
-    def stop_on_signal(signum: int, frame: FrameType | None) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, stop_on_signal)
+    viewer = start_viewer(command.serve, files=paths)
+    announce_viewer(viewer, command.serve, f"replaying {len(paths)} file(s)")
+    signal.signal(signal.SIGTERM, raise_keyboard_interrupt)
     try:
         if command.serve_secs is not None:
             time.sleep(command.serve_secs)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
 import numpy as np
 import viser
@@ -245,14 +244,3 @@ def parse_number(text: str, name: str) -> float:
     if not math.isfinite(value):
         raise ControlError(f"{name}: {text!r} is not a finite number")
     return value
-
-
-def wait_for_port_free(host: str, port: int, timeout_secs: float = 5.0) -> bool:
-    from app.viewer import port_is_free
-
-    deadline = time.monotonic() + timeout_secs
-    while time.monotonic() < deadline:
-        if port_is_free(host, port):
-            return True
-        time.sleep(0.05)
-    return False

@@ -16,6 +16,7 @@ import multiprocessing as mp
 import os
 import queue
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -170,12 +171,10 @@ class RobotRenderer(BaseObserver):
         self._requests.put(ClipRequest(record.epoch, record.last_update, record.env_steps, dict(record.policy_state)))
 
     def wait_idle(self, timeout_secs: float) -> bool:
-        """Wait for the clip in progress (tests and the end of a run)."""
-        deadline = threading.Event()
-        waited = 0.0
-        while self._busy.is_set() and waited < timeout_secs:
-            deadline.wait(0.05)
-            waited += 0.05
+        """Wait for the clip in progress (tests use it; a real run never waits)."""
+        deadline = time.monotonic() + timeout_secs
+        while self._busy.is_set() and time.monotonic() < deadline:
+            time.sleep(0.05)
         return not self._busy.is_set()
 
     def on_run_end(self) -> None:

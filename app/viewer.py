@@ -44,6 +44,16 @@ def port_is_free(host: str, port: int) -> bool:
     return True
 
 
+def wait_for_port_free(host: str, port: int, timeout_secs: float = 5.0) -> bool:
+    """True once nothing listens on ``port`` (servers may take a moment to let go)."""
+    deadline = time.monotonic() + timeout_secs
+    while time.monotonic() < deadline:
+        if port_is_free(host, port):
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def next_free_port(host: str, start: int, *, avoid: tuple[int, ...] = (), tries: int = 200) -> int:
     """``start`` if it is free, else the next free port above it."""
     for port in range(start, min(start + tries, 65536)):

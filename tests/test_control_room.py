@@ -6,8 +6,8 @@ import socket
 
 import numpy as np
 
-from app.control_room import ControlRoom, plane_series, wait_for_port_free
-from app.viewer import port_is_free
+from app.control_room import ControlRoom, plane_series
+from app.viewer import port_is_free, wait_for_port_free
 from ppg_core.config import TrainConfig
 from ppg_core.control import Control
 from ppg_core.objectives import PointClass

@@ -91,6 +91,12 @@ class TrainConfig:
     checkpoint_every: int = 10
     """Keep a numbered checkpoint every this many epochs; the latest epoch is always kept as last.pt."""
 
+    batch_first_epochs: int = 3
+    """The run folder keeps the roll-out batch, theta_old and the optimizer state of the first epochs (batches/), for the what-if lab ..."""
+
+    batch_every_epochs: int = 50
+    """... and of every k-th epoch after them (about 0.6 MB each for 4000 Ant samples)."""
+
     out: Path | None = None
     """Run folder. Default: a new folder runs/<env>_<algo>_s<seed>_<time>. Must be new or empty unless resuming."""
 
@@ -172,6 +178,8 @@ class TrainConfig:
             ),
             (any(size <= 0 for size in self.hidden_sizes), f"--hidden-sizes must be positive, got {self.hidden_sizes}"),
             (self.checkpoint_every <= 0, f"--checkpoint-every must be positive, got {self.checkpoint_every}"),
+            (self.batch_first_epochs < 0, f"--batch-first-epochs must be >= 0, got {self.batch_first_epochs}"),
+            (self.batch_every_epochs <= 0, f"--batch-every-epochs must be positive, got {self.batch_every_epochs}"),
             (
                 self.torch_threads is not None and self.torch_threads <= 0,
                 f"--torch-threads must be positive, got {self.torch_threads}",

@@ -7,6 +7,8 @@ Layout (all written by the trainer, at the end of each epoch, before it reports 
   time, so that the same seed, ``--num-envs`` and machine give a byte-identical file.
 - ``timing.csv``: per epoch, the wall-clock columns (Time, EpochSecs, StepsPerSecond).
 - ``events.jsonl``: every event (early stops, control changes, checkpoints, NaN guard).
+- ``batches/epoch_XXXXX.pt``: for the first and every k-th epoch, the roll-out batch,
+  theta_old and the policy optimizer's state before the first step (the what-if lab's input).
 - ``checkpoints/last.pt``: always the latest finished epoch (atomically replaced), so a
   run killed with SIGKILL loses at most the epoch in flight; ``checkpoints/epoch_XXXXX.pt``
   every ``checkpoint_every`` epochs. Checkpoints hold tensors and plain numbers only and
@@ -174,6 +176,24 @@ class RunFiles:
             buffer = io.StringIO()
             csv.writer(buffer).writerows(kept)
             _atomic_write_bytes(path, buffer.getvalue().encode())
+
+    # ---- kept batches (the what-if lab's input) ---------------------------------------------
+
+    @staticmethod
+    def keeps_batch(epoch: int, config: TrainConfig) -> bool:
+        return epoch < config.batch_first_epochs or epoch % config.batch_every_epochs == 0
+
+    def batch_path(self, epoch: int) -> Path:
+        return self.run_dir / "batches" / f"epoch_{epoch:05d}.pt"
+
+    def save_batch(self, epoch: int, state: dict[str, Any]) -> Path:
+        """``batches/epoch_XXXXX.pt``: tensors and numbers only, like the checkpoints."""
+        path = self.batch_path(epoch)
+        path.parent.mkdir(exist_ok=True)
+        temporary = path.with_suffix(".pt.tmp")
+        torch.save({"format": CHECKPOINT_FORMAT, **state}, temporary)
+        os.replace(temporary, path)
+        return path
 
     # ---- checkpoints -----------------------------------------------------------------------
 

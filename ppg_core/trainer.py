@@ -6,6 +6,7 @@ The four algorithms share everything here; they differ only in
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import importlib.metadata
 import math
@@ -20,11 +21,12 @@ import torch
 
 from ppg_core.config import ConfigError, TrainConfig, usable_cores
 from ppg_core.control import Control
-from ppg_core.diagnostics import PlaneStatistics, plane_statistics
+from ppg_core.diagnostics import PlaneStatistics
 from ppg_core.envs import DEFAULT_TOTAL_STEPS, VectorEnv, env_family, env_spaces
 from ppg_core.gae import gae_advantages, normalise
 from ppg_core.networks import GaussianPolicy, NumpyActor, ValueFunction
-from ppg_core.objectives import clip_rule_of, gaussian_log_prob, surrogate_terms
+from ppg_core.objectives import clip_rule_of, gaussian_log_prob
+from ppg_core.policy_update import PolicyBatch, PolicyUpdate, Snapshot, as_numpy, policy_iterations
 from ppg_core.records import (
     EpochBatch,
     EpochRecord,
@@ -81,15 +83,14 @@ def explained_variance(predicted: np.ndarray, target: np.ndarray) -> float:
 class _Batch:
     """One epoch's training tensors, flattened time-major (index t * E + e)."""
 
-    observations: torch.Tensor
-    actions: torch.Tensor
-    advantages: torch.Tensor
+    policy: PolicyBatch
     returns: torch.Tensor
-    logp_old: torch.Tensor
-    mean_old: torch.Tensor
-    log_std_old: torch.Tensor
     values: np.ndarray
     plane: EpochBatch
+
+    @property
+    def observations(self) -> torch.Tensor:
+        return self.policy.observations
 
 
 class Trainer:
@@ -278,7 +279,8 @@ class Trainer:
         self.env_steps += steps
         batch = self._prepare(rollout)
 
-        iterations, early, first, last = self._policy_iterations(batch)
+        update = self._policy_iterations(batch)
+        iterations, early, first, last = update.steps, update.early_stopped, update.first, update.last
         value_before, value_after, value_steps = self._fit_value(batch)
 
         self.epoch += 1
@@ -361,91 +363,77 @@ class Trainer:
             step_index=frozen_array(np.repeat(np.arange(steps, dtype=np.int32), num_envs)),
             episode_index=frozen_array(rollout.episode_index.reshape(-1)),
         )
-        return _Batch(
+        policy_batch = PolicyBatch(
             observations=observations,
             actions=actions,
             advantages=torch.from_numpy(advantages32),
-            returns=torch.from_numpy(returns.reshape(-1).astype(np.float32)),
             logp_old=logp_old,
             mean_old=mean_old,
             log_std_old=log_std_old.detach().clone(),
+        )
+        return _Batch(
+            policy=policy_batch,
+            returns=torch.from_numpy(returns.reshape(-1).astype(np.float32)),
             values=values.reshape(-1),
             plane=plane,
         )
 
-    def _policy_iterations(self, batch: _Batch) -> tuple[int, bool, PlaneStatistics, PlaneStatistics]:
-        """Lines 7-13: up to n steps, a snapshot before each and one after the last.
+    def _policy_iterations(self, batch: _Batch) -> PolicyUpdate:
+        """Lines 7-13, with a record to every observer per snapshot and the pause boundary between."""
+        settings = self.settings
 
-        Returns ``(steps taken, early stop fired, first snapshot, last snapshot)``.
-        """
-        config, settings = self.config, self.settings
-        iterations = settings.max_iterations
-        uses_early_stop = config.algo != "vpg" and settings.target_kl is not None
-        first: PlaneStatistics | None = None
-        for iteration in range(iterations + 1):
-            mean, log_std = self.policy(batch.observations)
-            logp = gaussian_log_prob(batch.actions, mean, log_std)
-            terms = surrogate_terms(
-                config.algo,
-                logp,
-                batch.logp_old,
-                batch.advantages,
-                upper=settings.upper,
-                lower=settings.lower,
-                clip_ratio=settings.clip_ratio,
-            )
-            objective = terms.mean()
-            if not torch.isfinite(objective):
-                raise NonFiniteError(
-                    f"the policy objective is {objective.item()} at epoch {self.epoch} iteration {iteration}"
-                )
-            log_ratio = (logp - batch.logp_old).detach()
-            stats = plane_statistics(
-                adv=batch.advantages,
-                log_ratio=log_ratio,
-                terms=terms.detach(),
-                mean=mean.detach(),
-                log_std=log_std.detach(),
-                mean_old=batch.mean_old,
-                log_std_old=batch.log_std_old,
-                upper=settings.upper,
-                lower=settings.lower,
-                clip_ratio=settings.clip_ratio,
-            )
-            first = first or stats
-            # Lines 9-11: stop before the step once the approximate KL passes the target.
-            early = uses_early_stop and iteration < iterations and stats.kl_k1 > settings.target_kl  # type: ignore[operator]
-            final = early or iteration == iterations
+        def emit(snapshot: Snapshot) -> None:
             record = IterationRecord(
                 update=self.update,
                 epoch=self.epoch,
-                iteration=iteration,
+                iteration=snapshot.iteration,
                 env_steps=self.env_steps,
                 batch=batch.plane,
-                log_ratio=frozen_array(log_ratio.numpy().copy()),
-                stats=stats,
-                early_stop=early,
-                final=final,
+                log_ratio=as_numpy(snapshot.log_ratio),
+                stats=snapshot.stats,
+                early_stop=snapshot.early_stop,
+                final=snapshot.final,
                 settings=settings,
             )
             self.update += 1
             for observer in self.observers:
                 observer.on_iteration(record)
-            if early:
-                self._event(
-                    "early_stop",
-                    f"k1 KL {stats.kl_k1:.4f} > target {settings.target_kl} at iteration {iteration}",
-                    iteration,
+            if snapshot.early_stop:
+                message = (
+                    f"k1 KL {snapshot.stats.kl_k1:.4f} > target {settings.target_kl} at iteration {snapshot.iteration}"
                 )
-            if final:
-                return iteration, early, first, stats
-            # The boundary between iterations: a paused run shows this snapshot and waits.
-            self.control.wait_at("iteration")
-            # Line 13: a step of gradient ascent on the objective.
-            self.policy_optimizer.zero_grad(set_to_none=True)
-            (-objective).backward()
-            self.policy_optimizer.step()
-        raise AssertionError("unreachable: the last iteration always returns")
+                self._event("early_stop", message, snapshot.iteration)
+
+        if self.files.keeps_batch(self.epoch, self.config):
+            self.files.save_batch(self.epoch, self._batch_state(batch))
+        return policy_iterations(
+            self.policy,
+            self.policy_optimizer,
+            batch.policy,
+            algo=self.config.algo,
+            settings=settings,
+            on_snapshot=emit,
+            between_iterations=lambda: self.control.wait_at("iteration"),
+        )
+
+    def _batch_state(self, batch: _Batch) -> dict[str, Any]:
+        """What the what-if lab needs to re-run this epoch's policy iterations exactly: the
+        batch, theta_old, and the policy optimizer's state before the first step."""
+        return {
+            "epoch": self.epoch,
+            "algo": self.config.algo,
+            "env": self.config.env,
+            "settings": dataclasses.asdict(self.settings),
+            "hidden_sizes": list(self.config.hidden_sizes),
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "observations": batch.policy.observations,
+            "actions": batch.policy.actions,
+            "advantages": batch.policy.advantages,
+            "logp_old": batch.policy.logp_old,
+            "policy": {name: value.detach().clone() for name, value in self.policy.state_dict().items()},
+            "policy_optimizer": copy.deepcopy(self.policy_optimizer.state_dict()),
+        }
 
     def _fit_value(self, batch: _Batch) -> tuple[float, float, int]:
         """Line 15: all value steps of MSE to the rewards-to-go, also after an early stop."""

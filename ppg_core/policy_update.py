@@ -1,0 +1,137 @@
+"""The policy iterations of one epoch (Algorithm 1, lines 7-13), shared by the trainer and the what-if lab.
+
+The same function runs a live epoch and re-runs a saved one, so a re-run with the run's own
+settings reproduces the recorded snapshots exactly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ppg_core.diagnostics import PlaneStatistics, plane_statistics
+from ppg_core.networks import GaussianPolicy
+from ppg_core.objectives import Algorithm, gaussian_log_prob, surrogate_terms
+from ppg_core.records import Settings
+from ppg_core.rollout import NonFiniteError
+
+
+@dataclass(frozen=True)
+class PolicyBatch:
+    """What the policy iterations need of a roll-out (tensors, flattened samples)."""
+
+    observations: torch.Tensor
+    """``[N, obs_dim]``"""
+    actions: torch.Tensor
+    """``[N, act_dim]``"""
+    advantages: torch.Tensor
+    """``[N]`` A-hat."""
+    logp_old: torch.Tensor
+    """``[N]`` log pi_old(a|s)."""
+    mean_old: torch.Tensor
+    """``[N, act_dim]``"""
+    log_std_old: torch.Tensor
+    """``[act_dim]``"""
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """One snapshot of the plane, before a step or after the last one."""
+
+    iteration: int
+    log_ratio: torch.Tensor
+    """``[N]`` d, detached."""
+    stats: PlaneStatistics
+    early_stop: bool
+    final: bool
+
+
+@dataclass(frozen=True)
+class PolicyUpdate:
+    steps: int
+    """Policy steps taken (n if no early stop)."""
+    early_stopped: bool
+    first: PlaneStatistics
+    last: PlaneStatistics
+
+
+def _ignore(_: Snapshot) -> None:
+    pass
+
+
+def _nothing() -> None:
+    pass
+
+
+def policy_iterations(
+    policy: GaussianPolicy,
+    optimizer: torch.optim.Optimizer,
+    batch: PolicyBatch,
+    *,
+    algo: Algorithm,
+    settings: Settings,
+    on_snapshot: Callable[[Snapshot], None] = _ignore,
+    between_iterations: Callable[[], None] = _nothing,
+) -> PolicyUpdate:
+    """Up to ``settings.max_iterations`` steps of gradient ascent, a snapshot before each and one after the last.
+
+    Before each step, the early stop (lines 9-11) ends the loop once k1 = mean(-d) exceeds
+    ``settings.target_kl`` (never for VPG, never when the target is None).
+
+    Raises:
+        NonFiniteError: the objective became NaN or inf.
+    """
+    iterations = settings.max_iterations
+    uses_early_stop = algo != "vpg" and settings.target_kl is not None
+    first: PlaneStatistics | None = None
+    for iteration in range(iterations + 1):
+        mean, log_std = policy(batch.observations)
+        logp = gaussian_log_prob(batch.actions, mean, log_std)
+        terms = surrogate_terms(
+            algo,
+            logp,
+            batch.logp_old,
+            batch.advantages,
+            upper=settings.upper,
+            lower=settings.lower,
+            clip_ratio=settings.clip_ratio,
+        )
+        objective = terms.mean()
+        if not torch.isfinite(objective):
+            raise NonFiniteError(f"the policy objective is {objective.item()} at policy iteration {iteration}")
+        log_ratio = (logp - batch.logp_old).detach()
+        stats = plane_statistics(
+            adv=batch.advantages,
+            log_ratio=log_ratio,
+            terms=terms.detach(),
+            mean=mean.detach(),
+            log_std=log_std.detach(),
+            mean_old=batch.mean_old,
+            log_std_old=batch.log_std_old,
+            upper=settings.upper,
+            lower=settings.lower,
+            clip_ratio=settings.clip_ratio,
+        )
+        first = first or stats
+        early = uses_early_stop and iteration < iterations and stats.kl_k1 > settings.target_kl  # type: ignore[operator]
+        final = early or iteration == iterations
+        on_snapshot(Snapshot(iteration, log_ratio, stats, early, final))
+        if final:
+            return PolicyUpdate(iteration, early, first, stats)
+        # The boundary between iterations: a paused run shows this snapshot and waits here.
+        between_iterations()
+        # Line 13: a step of gradient ascent on the objective.
+        optimizer.zero_grad(set_to_none=True)
+        (-objective).backward()
+        optimizer.step()
+    raise AssertionError("unreachable: the last iteration always returns")
+
+
+def as_numpy(log_ratio: torch.Tensor) -> np.ndarray:
+    """A read-only float32 copy of d for a record."""
+    array = log_ratio.numpy().copy()
+    array.flags.writeable = False
+    return array

@@ -1,0 +1,79 @@
+"""The what-if lab's engine: re-run a kept epoch's policy iterations under other rules.
+
+A kept epoch (``batches/epoch_XXXXX.pt`` in a run folder) holds the roll-out batch,
+theta_old and the policy optimizer's state before the first step. Re-running it with the
+run's own settings reproduces the recorded snapshots exactly; with another algorithm,
+other bounds, another target KL (or none) it shows what those would have done to the
+same samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ppg_core.config import ConfigError
+from ppg_core.networks import GaussianPolicy
+from ppg_core.objectives import Algorithm
+from ppg_core.policy_update import PolicyBatch, Snapshot, policy_iterations
+from ppg_core.records import Settings
+
+
+@dataclass(frozen=True)
+class KeptEpoch:
+    epoch: int
+    algo: Algorithm
+    env: str
+    settings: Settings
+    state: dict[str, Any]
+
+    @property
+    def samples(self) -> int:
+        return int(self.state["advantages"].shape[0])
+
+
+def load_kept_epoch(path: Path) -> KeptEpoch:
+    """Read a kept epoch in torch's weights-only mode (opening it never runs code)."""
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such kept epoch; see the run folder's batches/") from None
+    except Exception as error:
+        raise ConfigError(f"{path} is not a readable kept epoch ({type(error).__name__})") from error
+    return KeptEpoch(int(state["epoch"]), state["algo"], state["env"], Settings(**state["settings"]), state)
+
+
+def rerun_epoch(kept: KeptEpoch, *, algo: Algorithm | None = None, **changes: Any) -> list[Snapshot]:
+    """Every snapshot of the epoch's policy iterations, re-run from theta_old.
+
+    Args:
+        kept: from :func:`load_kept_epoch`.
+        algo: another objective (default: the run's).
+        changes: Settings fields to change: upper, lower, clip_ratio, target_kl (None: no
+            early stop), max_iterations, pi_lr.
+    """
+    state = kept.state
+    settings = dataclasses.replace(kept.settings, **changes)
+    policy = GaussianPolicy(state["obs_dim"], state["act_dim"], tuple(state["hidden_sizes"]), -0.5)
+    policy.load_state_dict(state["policy"])
+    optimizer = torch.optim.Adam(policy.parameters(), lr=settings.pi_lr)
+    optimizer.load_state_dict(state["policy_optimizer"])
+    for group in optimizer.param_groups:
+        group["lr"] = settings.pi_lr
+    with torch.no_grad():
+        mean_old, log_std_old = policy(state["observations"])
+    batch = PolicyBatch(
+        observations=state["observations"],
+        actions=state["actions"],
+        advantages=state["advantages"],
+        logp_old=state["logp_old"],
+        mean_old=mean_old,
+        log_std_old=log_std_old.detach().clone(),
+    )
+    snapshots: list[Snapshot] = []
+    policy_iterations(policy, optimizer, batch, algo=algo or kept.algo, settings=settings, on_snapshot=snapshots.append)
+    return snapshots

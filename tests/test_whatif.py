@@ -44,7 +44,7 @@ def test_rerun_with_the_runs_own_settings_reproduces_the_snapshots_exactly(kept_
 
 
 def test_what_if_other_rules(kept_run) -> None:
-    run_dir, recorder = kept_run
+    run_dir, _ = kept_run
     kept = load_kept_epoch(run_dir / "batches" / "epoch_00002.pt")
     unbounded = rerun_epoch(kept, algo="ppg-nclip", target_kl=None, max_iterations=20)
     assert len(unbounded) == 21 and not any(snapshot.early_stop for snapshot in unbounded)

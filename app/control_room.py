@@ -10,6 +10,8 @@ value shows its reason in the page and changes nothing. All browsers share one s
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import threading
 
@@ -64,7 +66,8 @@ class ControlRoom(BaseObserver):
         self.host = host
         self.port = next_free_port(host, port)
         self.refresh_secs = 1.0 / refresh_hz
-        self.server = viser.ViserServer(host=host, port=self.port, label="ppg-viz control room", verbose=False)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; ours prints the URL
+            self.server = viser.ViserServer(host=host, port=self.port, label="ppg-viz control room", verbose=False)
         self._latest: IterationRecord | None = None
         self._shown_update = -1
         self._lock = threading.Lock()
@@ -229,7 +232,8 @@ class ControlRoom(BaseObserver):
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
-        self.server.stop()
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server.stop()
 
     def on_run_end(self) -> None:
         self._show_status()

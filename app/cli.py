@@ -275,14 +275,77 @@ def replay(args: Sequence[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": train, "replay": replay}
+@dataclass(frozen=True)
+class OpenCommand:
+    """Browse a run folder's epochs and re-run its kept epochs in the what-if lab: ppg-viz open runs/<run>."""
+
+    run_dir: tyro.conf.Positional[Path]
+    """The folder a ppg-viz train run wrote (config.json, progress.csv, run.rrd, batches/)."""
+    host: str = "127.0.0.1"
+    """Interface to bind. Anything but loopback lets anyone who can reach the port see the run."""
+    port: int = 8080
+    """The page's port (the next free one above it if taken)."""
+    open: bool = True
+    """Open a browser on the page when the machine has one (--no-open not to)."""
+    serve_secs: float | None = None
+    """Stop after this many seconds (default: serve until Ctrl-C)."""
+
+
+def serve_until_done(serve_secs: float | None, stop) -> None:
+    """Block until Ctrl-C, SIGTERM or ``serve_secs``, then call ``stop``."""
+    signal.signal(signal.SIGTERM, raise_keyboard_interrupt)
+    try:
+        if serve_secs is not None:
+            time.sleep(serve_secs)
+        else:
+            while True:
+                time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stop()
+
+
+def announce_page(what: str, url: str, port: int, asked_port: int, open_browser: bool) -> None:
+    if port != asked_port:
+        print(f"port {asked_port} was taken: using {port}")
+    print(f"{what}: {url}", flush=True)
+    if open_browser:
+        from app.viewer import open_in_browser
+
+        open_in_browser(url)
+
+
+def open_run(args: Sequence[str]) -> int:
+    command = tyro.cli(OpenCommand, args=list(args), prog="ppg-viz open")
+    from app.open_run import RunBrowser, check_run_dir
+    from app.viewer import loopback_warning
+
+    try:
+        check_run_dir(command.run_dir)
+    except ConfigError as error:
+        fail(str(error))
+    warning = loopback_warning(command.host)
+    if warning:
+        print(warning, file=sys.stderr)
+    browser = RunBrowser(command.run_dir, host=command.host, port=command.port)
+    announce_page(f"run {command.run_dir}", browser.url, browser.port, command.port, command.open)
+    serve_until_done(command.serve_secs, browser.stop)
+    return 0
+
+
+COMMANDS = {"train": train, "replay": replay, "open": open_run}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help"):
         print(
-            "usage: ppg-viz {train} [--help] ...\n\n  train   train VPG, PPO or PPG and watch the advantage-policy plane"
+            "usage: ppg-viz {train,replay,open,demo} [--help] ...\n\n"
+            "  train   train VPG, PPO or PPG and watch the advantage-policy plane\n"
+            "  replay  serve rerun's view of saved run.rrd files\n"
+            "  open    browse a run folder's epochs and re-run them in the what-if lab\n"
+            "  demo    the guided lessons of the clipping quadrants (no training needed)"
         )
         return 0 if args else EXIT_BAD_INPUT
     name, rest = args[0], args[1:]

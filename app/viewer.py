@@ -162,13 +162,7 @@ class RerunWebViewer:
         raise ViewerError(f"the rerun viewer did not listen within {timeout_secs:.0f} s")
 
     def open_browser(self) -> bool:
-        """Open the page if this machine has a display and a browser; True if one was opened."""
-        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or sys.platform == "darwin"):
-            return False
-        try:
-            return webbrowser.open(self.url)
-        except webbrowser.Error:
-            return False
+        return open_in_browser(self.url)
 
     def stop(self) -> None:
         """Stop the whole process group (the console script and the native viewer under it)
@@ -200,3 +194,13 @@ class RerunWebViewer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def open_in_browser(url: str) -> bool:
+    """Open ``url`` if this machine has a display and a browser; True if one was opened."""
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or sys.platform == "darwin"):
+        return False
+    try:
+        return webbrowser.open(url)
+    except webbrowser.Error:
+        return False

@@ -6,7 +6,8 @@ import socket
 
 import numpy as np
 
-from app.control_room import ControlRoom, plane_series
+from app.control_room import ControlRoom, record_lines
+from app.plane_plot import plane_columns
 from app.viewer import port_is_free, wait_for_port_free
 from ppg_core.config import TrainConfig
 from ppg_core.control import Control
@@ -38,13 +39,13 @@ def test_bad_values_are_refused_with_a_message_and_never_queued() -> None:
         cases = [("upper_input", "-0.1", "must be > 0"), ("lower_input", "0.3", "must be < 0"), ("target_kl_input", "0", "target KL"),
                  ("upper_input", "abc", "not a number"), ("pi_lr_input", "5", "learning rate"), ("iterations_input", "2.5", "whole number")]  # fmt: skip
         for field, text, fragment in cases:
-            good = getattr(room, field).value
-            getattr(room, field).value = text
+            good = getattr(room.form, field).value
+            getattr(room.form, field).value = text
             assert room.apply_settings() is False
             assert "refused, nothing changed" in room.message.content and fragment in room.message.content
-            getattr(room, field).value = good
+            getattr(room.form, field).value = good
         assert control.take_settings(settings_from(TrainConfig())) is None, "nothing was queued"
-        room.upper_input.value = "0.3"
+        room.form.upper_input.value = "0.3"
         assert room.apply_settings() is True
         applied = control.take_settings(settings_from(TrainConfig()))
         assert applied is not None and applied.upper == 0.3
@@ -61,7 +62,8 @@ def test_plane_series_match_the_classes_of_the_recording(tmp_path) -> None:
     )
     Trainer(config, run_dir=tmp_path / "run", observers=[recorder]).run()
     record = recorder.iterations[-1]
-    data, class_ids = plane_series(record, "ppg")
+    data = plane_columns(record.advantages, record.log_ratio, record_lines(record, "ppg"))
+    class_ids = list(PointClass.NAMES)
     x = data[0]
     assert np.all(np.diff(x) >= 0), "uPlot needs x ascending"
     counts = record.stats.counts

@@ -10,7 +10,15 @@ from dataclasses import dataclass
 
 import torch
 
-from ppg_core.objectives import PlaneCounts, gaussian_entropy, gaussian_kl, kl_k1, kl_k3, mean_log_ratio, plane_counts
+from ppg_core.objectives import (
+    PlaneCounts,
+    gaussian_entropy,
+    gaussian_kl,
+    kl_k1,
+    kl_k3,
+    mean_log_ratio,
+    plane_count_tensor,
+)
 
 
 @dataclass(frozen=True)
@@ -62,22 +70,25 @@ def plane_statistics(
     with torch.no_grad():
         count = adv.shape[0]
         right = adv >= 0
+        kl_forward, kl_reverse = _kl_both_ways(mean, log_std, mean_old, log_std_old)
         scalars = torch.stack(
             [
-                terms[right].sum() / count,
-                terms[~right].sum() / count,
+                (terms * right).sum() / count,
+                (terms * ~right).sum() / count,
                 kl_k1(log_ratio),
                 mean_log_ratio(log_ratio),
                 kl_k3(log_ratio),
-                gaussian_kl(mean, log_std, mean_old, log_std_old),
-                gaussian_kl(mean_old, log_std_old, mean, log_std),
+                kl_forward,
+                kl_reverse,
                 gaussian_entropy(log_std),
             ]
-        ).tolist()
-        counts = plane_counts(adv, log_ratio, upper=upper, lower=lower, clip_ratio=clip_ratio)
-    objective_pos, objective_neg, k1, mean_d, k3, exact, exact_reverse, entropy = scalars
+        )
+        counts = plane_count_tensor(adv, log_ratio, upper=upper, lower=lower, clip_ratio=clip_ratio)
+        # One host sync for every number of the snapshot (float64 holds the int counts exactly).
+        values = torch.cat([scalars.double(), counts.double()]).tolist()
+    objective_pos, objective_neg, k1, mean_d, k3, exact, exact_reverse, entropy = values[:8]
     return PlaneStatistics(
-        counts=counts,
+        counts=PlaneCounts(*(int(value) for value in values[8:])),
         objective_pos=objective_pos,
         objective_neg=objective_neg,
         objective=objective_pos + objective_neg,
@@ -88,3 +99,21 @@ def plane_statistics(
         kl_exact_reverse=exact_reverse,
         entropy=entropy,
     )
+
+
+def _kl_both_ways(
+    mean: torch.Tensor, log_std: torch.Tensor, mean_old: torch.Tensor, log_std_old: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``KL(pi || pi_old)`` and ``KL(pi_old || pi)``, averaged over states, from one pass over the means.
+
+    With a state-independent log std (the paper's policy) the squared mean gap can be
+    averaged over states first, so both directions cost one ``[N, act_dim]`` pass instead
+    of two; it is the same sum as :func:`ppg_core.objectives.gaussian_kl`, reordered.
+    """
+    if log_std.dim() != 1 or log_std_old.dim() != 1:
+        return gaussian_kl(mean, log_std, mean_old, log_std_old), gaussian_kl(mean_old, log_std_old, mean, log_std)
+    mean_gap = (mean - mean_old).square().mean(dim=0)  # [act_dim]
+    log_gap = log_std - log_std_old
+    forward = 0.5 * (torch.exp(2.0 * log_gap) + mean_gap * torch.exp(-2.0 * log_std_old) - 1.0) - log_gap
+    reverse = 0.5 * (torch.exp(-2.0 * log_gap) + mean_gap * torch.exp(-2.0 * log_std) - 1.0) + log_gap
+    return forward.sum(), reverse.sum()

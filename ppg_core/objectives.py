@@ -278,6 +278,37 @@ class PlaneCounts:
         return 0, 0
 
 
+def plane_count_tensor(
+    adv: torch.Tensor, log_ratio: torch.Tensor, *, upper: float, lower: float, clip_ratio: float
+) -> torch.Tensor:
+    """The nine numbers of :class:`PlaneCounts`, in its field order, as one int64 tensor.
+
+    Kept on the device so a caller can fetch them with its other scalars in one host sync.
+    Quadrants come from one bincount of (side, sign of d) rather than nine masks: the
+    counting runs every snapshot, 80 times an epoch.
+    """
+    right = adv >= 0
+    # 0..5 = (left, right) x (d < 0, d == 0, d > 0)
+    cell = (torch.sign(log_ratio) + 1).long() + 3 * right.long()
+    cells = torch.bincount(cell, minlength=6)
+    ppo_upper, ppo_lower = ppo_clip_lines(clip_ratio)
+    right_d = torch.where(right, log_ratio, -math.inf)  # d of A >= 0 samples, -inf elsewhere
+    left_d = torch.where(right, math.inf, log_ratio)  # d of A < 0 samples, +inf elsewhere
+    return torch.stack(
+        [
+            cells[5],  # Q1: A >= 0, d > 0
+            cells[2],  # Q2: A < 0, d > 0
+            cells[0],  # Q3: A < 0, d < 0
+            cells[3],  # Q4: A >= 0, d < 0
+            cells[1] + cells[4],  # on the axis, d == 0
+            (right_d > upper).sum(),
+            (left_d < lower).sum(),
+            (right_d > ppo_upper).sum(),
+            (left_d < ppo_lower).sum(),
+        ]
+    )
+
+
 def plane_counts(
     adv: torch.Tensor, log_ratio: torch.Tensor, *, upper: float, lower: float, clip_ratio: float
 ) -> PlaneCounts:
@@ -286,21 +317,5 @@ def plane_counts(
     Args:
         adv, log_ratio: ``[N]`` tensors.
     """
-    right = adv >= 0
-    up = log_ratio > 0
-    down = log_ratio < 0
-    ppo_upper, ppo_lower = ppo_clip_lines(clip_ratio)
-    values = torch.stack(
-        [
-            (right & up).sum(),
-            (~right & up).sum(),
-            (~right & down).sum(),
-            (right & down).sum(),
-            (log_ratio == 0).sum(),
-            (right & (log_ratio > upper)).sum(),
-            (~right & (log_ratio < lower)).sum(),
-            (right & (log_ratio > ppo_upper)).sum(),
-            (~right & (log_ratio < ppo_lower)).sum(),
-        ]
-    ).tolist()
+    values = plane_count_tensor(adv, log_ratio, upper=upper, lower=lower, clip_ratio=clip_ratio).tolist()
     return PlaneCounts(*values)

@@ -136,6 +136,18 @@ def test_exact_kl_agrees_with_monte_carlo() -> None:
     assert gaussian_kl(mean_p, log_std_p, mean_p, log_std_p).item() == pytest.approx(0.0, abs=1e-7)
 
 
+def test_the_snapshots_two_way_kl_is_the_same_sum_as_gaussian_kl() -> None:
+    from ppg_core.diagnostics import _kl_both_ways
+
+    generator = torch.Generator().manual_seed(5)
+    mean, mean_old = torch.randn(500, 4, generator=generator), torch.randn(500, 4, generator=generator)
+    log_std, log_std_old = torch.tensor([-0.5, -0.2, 0.1, 0.3]), torch.tensor([-0.4, -0.6, 0.0, 0.2])
+    forward, reverse = _kl_both_ways(mean, log_std, mean_old, log_std_old)
+    assert forward.item() == pytest.approx(gaussian_kl(mean, log_std, mean_old, log_std_old).item(), rel=1e-5)
+    assert reverse.item() == pytest.approx(gaussian_kl(mean_old, log_std_old, mean, log_std).item(), rel=1e-5)
+    assert forward.item() != pytest.approx(reverse.item(), rel=1e-3), "KL is not symmetric: the test can tell them apart"
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(-3, 3), min_size=1, max_size=64))
 def test_kl_estimators(values: list[float]) -> None:

@@ -9,6 +9,7 @@ same samples.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,7 +62,9 @@ def rerun_epoch(kept: KeptEpoch, *, algo: Algorithm | None = None, **changes: An
     policy = GaussianPolicy(state["obs_dim"], state["act_dim"], tuple(state["hidden_sizes"]), -0.5)
     policy.load_state_dict(state["policy"])
     optimizer = torch.optim.Adam(policy.parameters(), lr=settings.pi_lr)
-    optimizer.load_state_dict(state["policy_optimizer"])
+    # A copy: Adam's load_state_dict keeps the given tensors and step() updates them in
+    # place, which would make a second re-run of the same kept epoch start from the first's end.
+    optimizer.load_state_dict(copy.deepcopy(state["policy_optimizer"]))
     for group in optimizer.param_groups:
         group["lr"] = settings.pi_lr
     with torch.no_grad():

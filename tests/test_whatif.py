@@ -43,6 +43,16 @@ def test_rerun_with_the_runs_own_settings_reproduces_the_snapshots_exactly(kept_
         assert snapshot.early_stop == record.early_stop
 
 
+def test_a_rerun_does_not_change_the_kept_epoch(kept_run) -> None:
+    run_dir, _ = kept_run
+    kept = load_kept_epoch(run_dir / "batches" / "epoch_00002.pt")
+    first = rerun_epoch(kept, algo="vpg", max_iterations=5)
+    rerun_epoch(kept, algo="ppg", target_kl=None, max_iterations=20)
+    again = rerun_epoch(kept, algo="vpg", max_iterations=5)
+    for one, other in zip(first, again, strict=True):
+        assert np.array_equal(one.log_ratio.numpy(), other.log_ratio.numpy()), f"iteration {one.iteration} differs"
+
+
 def test_what_if_other_rules(kept_run) -> None:
     run_dir, _ = kept_run
     kept = load_kept_epoch(run_dir / "batches" / "epoch_00002.pt")

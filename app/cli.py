@@ -334,7 +334,53 @@ def open_run(args: Sequence[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": train, "replay": replay, "open": open_run}
+@dataclass(frozen=True)
+class DemoCommand:
+    """The guided lessons of the clipping quadrants on a real AntBulletEnv-v0 batch: no training needed."""
+
+    list: bool = False
+    """Name the lessons and exit."""
+    lesson: str | None = None
+    """Start at this lesson (a key from --list)."""
+    host: str = "127.0.0.1"
+    """Interface to bind. Anything but loopback lets anyone who can reach the port see the page."""
+    port: int = 8090
+    """The page's port (the next free one above it if taken)."""
+    open: bool = True
+    """Open a browser on the page when the machine has one (--no-open not to)."""
+    serve_secs: float | None = None
+    """Stop after this many seconds (default: serve until Ctrl-C)."""
+
+
+def demo(args: Sequence[str]) -> int:
+    command = tyro.cli(DemoCommand, args=list(args), prog="ppg-viz demo")
+    from app.lessons import lesson_by_key, lesson_list, load_demo_batch
+
+    if command.list:
+        print(lesson_list())
+        return 0
+    if command.lesson is not None:
+        try:
+            lesson_by_key(command.lesson)
+        except KeyError as error:
+            fail(f"--lesson: {error.args[0]} (see ppg-viz demo --list)")
+    try:
+        batch = load_demo_batch()
+    except ConfigError as error:
+        fail(f"{error} (regenerate it with: python -m app.make_demo_batch)")
+    from app.demo import DemoRoom
+    from app.viewer import loopback_warning
+
+    warning = loopback_warning(command.host)
+    if warning:
+        print(warning, file=sys.stderr)
+    room = DemoRoom(batch, host=command.host, port=command.port, lesson=command.lesson)
+    announce_page("lessons", room.url, room.port, command.port, command.open)
+    serve_until_done(command.serve_secs, room.stop)
+    return 0
+
+
+COMMANDS = {"train": train, "replay": replay, "open": open_run, "demo": demo}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -33,7 +33,7 @@ __all__ = ["DEFAULT_PORT", "ControlRoom", "parse_number", "record_lines"]
 def record_lines(record: IterationRecord, algo: str) -> PlaneLines:
     """The clip lines of a snapshot: its run's rule, under the settings in force then."""
     settings = record.settings
-    return PlaneLines(clip_rule_of(algo), settings.upper, settings.lower, settings.clip_ratio)  # type: ignore[arg-type]
+    return PlaneLines.of_run(clip_rule_of(algo), settings.upper, settings.lower, settings.clip_ratio)  # type: ignore[arg-type]
 
 
 class ControlRoom(BaseObserver):

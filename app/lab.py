@@ -44,7 +44,9 @@ class LabRun:
         return self.snapshots[min(iteration, len(self.snapshots) - 1)]
 
     def lines(self) -> PlaneLines:
-        return PlaneLines(clip_rule_of(self.algo), self.settings.upper, self.settings.lower, self.settings.clip_ratio)
+        return PlaneLines.of_run(
+            clip_rule_of(self.algo), self.settings.upper, self.settings.lower, self.settings.clip_ratio
+        )
 
     def curve(self, name: str) -> np.ndarray:
         if name == "clipped":

@@ -95,7 +95,7 @@ class RunBrowser:
 
     def _lines(self) -> PlaneLines:
         config = self.config
-        return PlaneLines(
+        return PlaneLines.of_run(
             clip_rule_of(config.get("algo", "ppg")),
             float(config.get("upper", 0.2)),
             float(config.get("lower", -0.2)),

@@ -28,27 +28,34 @@ def css(rgba: tuple[int, int, int, int]) -> str:
 
 @dataclass(frozen=True)
 class PlaneLines:
-    """Which clip lines a plane shows: the rule in force and, faintly, the other one."""
+    """Which clip lines a plane shows: the rule in force and, faintly, another one for comparison."""
 
     rule: ClipRule
     upper: float
     lower: float
     clip_ratio: float
-    show_other_rule: bool = True
+    faint_rule: ClipRule | None = None
+
+    @classmethod
+    def of_run(cls, rule: ClipRule, upper: float, lower: float, clip_ratio: float) -> PlaneLines:
+        """A run's lines, with the other rule drawn faintly (PPO's beside PPG's; PPG's otherwise)."""
+        return cls(rule, upper, lower, clip_ratio, faint_rule="ppo" if rule == "ppg" else "ppg")
 
     def lines(self, rule: ClipRule) -> tuple[float, float]:
         """``(upper line, lower line)`` in d under ``rule`` (infinite when it does not clip)."""
         return clip_thresholds(rule, upper=self.upper, lower=self.lower, clip_ratio=self.clip_ratio)
 
-    @property
-    def other_rule(self) -> ClipRule:
-        return "ppo" if self.rule != "ppo" else "ppg"
-
 
 def plane_columns(
-    advantages: np.ndarray, log_ratio: np.ndarray, lines: PlaneLines, *, max_points: int = 4000
+    advantages: np.ndarray,
+    log_ratio: np.ndarray,
+    lines: PlaneLines,
+    *,
+    max_points: int = 4000,
+    highlight: np.ndarray | None = None,
 ) -> tuple[np.ndarray, ...]:
-    """uPlot data: sorted x, one y column per class, the two clip lines, the other rule's two lines.
+    """uPlot data: sorted x, one y column per class, the two clip lines, the faint rule's two lines,
+    and, when ``highlight`` (``[N]`` bool) is given, a column of the highlighted points.
 
     Classes come from ``classify_points`` under ``lines.rule`` and its bounds, the same
     function rerun's recording uses, so both views colour a point alike.
@@ -58,6 +65,7 @@ def plane_columns(
     if advantages.shape[0] > max_points:  # an even subsample keeps the cloud's shape
         chosen = np.linspace(0, advantages.shape[0] - 1, max_points).round().astype(np.int64)
         advantages, log_ratio = advantages[chosen], log_ratio[chosen]
+        highlight = None if highlight is None else highlight[chosen]
     order = np.argsort(advantages, kind="stable")  # uPlot wants x ascending
     x32, y32 = advantages[order], log_ratio[order]
     upper, lower = lines.lines(lines.rule)
@@ -69,19 +77,15 @@ def plane_columns(
         return np.where(side, value if math.isfinite(value) else np.nan, np.nan)
 
     right = x >= 0
-    other_upper, other_lower = lines.lines(lines.other_rule) if lines.show_other_rule else (math.inf, -math.inf)
-    return (
-        x,
-        *columns,
-        line(upper, right),
-        line(lower, ~right),
-        line(other_upper, right),
-        line(other_lower, ~right),
-    )
+    faint_upper, faint_lower = lines.lines(lines.faint_rule) if lines.faint_rule else (math.inf, -math.inf)
+    data = [x, *columns, line(upper, right), line(lower, ~right), line(faint_upper, right), line(faint_lower, ~right)]
+    if highlight is not None:
+        data.append(np.where(np.asarray(highlight)[order], y, np.nan))
+    return tuple(data)
 
 
-def plane_series(rule_name: str = "PPG") -> tuple[uplot.Series, ...]:
-    """The series that go with :func:`plane_columns` (x first)."""
+def plane_series(highlight_label: str | None = None) -> tuple[uplot.Series, ...]:
+    """The series that go with :func:`plane_columns` (x first; a last one for highlighted points if labelled)."""
     series = [uplot.Series(label="A-hat")]
     for class_id, name in PointClass.NAMES.items():
         colour = css(CLASS_COLOURS[class_id])
@@ -104,6 +108,11 @@ def plane_series(rule_name: str = "PPG") -> tuple[uplot.Series, ...]:
         uplot.Series(label="other rule, upper", stroke=faint, width=1.5, dash=(6, 4), points=no_points),
         uplot.Series(label="other rule, lower", stroke=faint, width=1.5, dash=(6, 4), points=no_points),
     ]
+    if highlight_label is not None:
+        ring = uplot.Series_Points(
+            show=True, size=8, space=0, width=1.5, stroke="rgba(0, 0, 0, 0.9)", fill="rgba(0, 0, 0, 0)"
+        )
+        series.append(uplot.Series(label=highlight_label, stroke="rgba(0, 0, 0, 0.9)", width=0, points=ring))
     return tuple(series)
 
 
@@ -115,9 +124,9 @@ def plane_scales(log_ratio: np.ndarray, lines: PlaneLines) -> dict[str, uplot.Sc
     return {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=False, range=(-limit, limit))}
 
 
-def add_plane(gui, title: str, lines: PlaneLines, *, aspect: float = 1.3):
+def add_plane(gui, title: str, lines: PlaneLines, *, aspect: float = 1.3, highlight_label: str | None = None):
     """An empty plane plot in ``gui`` (a viser GUI or a folder/tab of it)."""
-    series = plane_series()
+    series = plane_series(highlight_label)
     empty = tuple(np.zeros(1) for _ in series)
     return gui.add_uplot(
         empty,
@@ -129,9 +138,13 @@ def add_plane(gui, title: str, lines: PlaneLines, *, aspect: float = 1.3):
     )
 
 
-def show_plane(handle, advantages: np.ndarray, log_ratio: np.ndarray, lines: PlaneLines) -> None:
-    """Put one snapshot into a plot made by :func:`add_plane`."""
-    handle.data = plane_columns(advantages, log_ratio, lines)
+def show_plane(
+    handle, advantages: np.ndarray, log_ratio: np.ndarray, lines: PlaneLines, highlight: np.ndarray | None = None
+) -> None:
+    """Put one snapshot into a plot made by :func:`add_plane` (``highlight`` if it was made with a label)."""
+    if highlight is None and len(handle.series) > 12:
+        highlight = np.zeros(np.asarray(advantages).shape[0], dtype=bool)
+    handle.data = plane_columns(advantages, log_ratio, lines, highlight=highlight)
     handle.scales = plane_scales(log_ratio, lines)
 
 

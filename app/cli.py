@@ -63,11 +63,8 @@ class TrainCommand:
     control_port: int = 8080
     """The control room's port (the next free one above it if taken)."""
     robot: bool = True
-    """Render clips of the current policy into the robot panel (--no-robot not to)."""
-    robot_every: int = 10
-    """Render a clip every this many epochs."""
-    robot_frames: int = 100
-    """Frames per clip (fewer if the episode ends first)."""
+    """Render the recorded training episodes into the robot panels (--no-robot not to; --robot-every and
+    --robot-frames set which epochs and how many steps)."""
 
 
 def raise_keyboard_interrupt(signum: int, frame: FrameType | None) -> None:
@@ -153,7 +150,7 @@ def train(args: Sequence[str]) -> int:
     run_dir = config.resume if resume else (config.out or default_run_dir(config))
     assert run_dir is not None
 
-    for name in ("plane_first_epochs", "plane_every", "robot_every", "robot_frames"):
+    for name in ("plane_first_epochs", "plane_every"):
         if getattr(command, name) <= 0:
             fail(f"--{name.replace('_', '-')} must be positive, got {getattr(command, name)}")
     if command.plane_max_points is not None and command.plane_max_points <= 0:
@@ -177,9 +174,14 @@ def train(args: Sequence[str]) -> int:
 
         room = ControlRoom(control, host=command.serve.host, port=command.control_port)
         observers.append(room)
-    if command.robot:
+    if command.robot and config.robot_every > 0:
         observers.append(
-            RobotRenderer(recorder.log_frame, every_epochs=command.robot_every, frames=command.robot_frames)
+            RobotRenderer(
+                recorder.log_frame,
+                every_epochs=config.robot_every,
+                frames=config.robot_frames,
+                pose_sinks=[room.show_robot_clip] if room is not None else [],
+            )
         )
     observers.append(QueuedObserver(recorder))
     try:

@@ -20,6 +20,7 @@ import viser
 from app.forms import SettingsForm, parse_number
 from app.lab import WhatIfLab
 from app.plane_plot import PlaneLines, add_plane, show_plane
+from app.robot_scene import RobotScene
 from app.viewer import next_free_port
 from ppg_core.control import Control, ControlError
 from ppg_core.objectives import clip_rule_of
@@ -55,6 +56,7 @@ class ControlRoom(BaseObserver):
         self._stop = threading.Event()
         self.frames_shown = 0
         self._build()
+        self.robot = RobotScene(self.server)
         self._thread = threading.Thread(target=self._refresh_loop, daemon=True, name="control-room")
         self._thread.start()
 
@@ -174,7 +176,12 @@ class ControlRoom(BaseObserver):
             )
             self.frames_shown += 1
 
+    def show_robot_clip(self, shapes, epoch: int, body_poses, seconds_per_frame: float) -> None:
+        """A robot renderer's pose sink: play the clip's body poses in the 3D scene."""
+        self.robot.show_clip(shapes, epoch, body_poses, seconds_per_frame)
+
     def stop(self) -> None:
+        self.robot.stop()
         self._stop.set()
         self._thread.join(timeout=5)
         if self.lab is not None:

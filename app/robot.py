@@ -1,11 +1,16 @@
-"""The robot panel: headless-rendered clips of the current policy, made in a worker process.
+"""The robot panel: headless-rendered clips of the training episodes, made in a worker process.
 
-Every ``every_epochs`` epochs the renderer process receives the policy's parameters (from
-the epoch record), runs one episode of the policy's mean action in its own copy of the env,
-and renders up to ``frames`` frames with the engine's headless renderer (pybullet's
-TinyRenderer; MuJoCo through EGL). It runs at the lowest CPU priority, so on a busy machine
-it only uses time the trainer leaves idle, and a clip still in progress makes the next
-request be skipped rather than queued: rendering never stalls training.
+On the epochs that record them (``--robot-every``), env 0 of the training run captures its
+simulator state after each of the epoch's first ``--robot-frames`` steps
+(:mod:`ppg_core.simulator`, about 30 us a step). The renderer process restores its own copy
+of the env to each recorded state and renders it with the engine's headless renderer
+(pybullet's TinyRenderer; MuJoCo through EGL), and reads the robot's body poses for the
+control room's 3D view. So the clip is the training episode itself, not a re-enactment.
+For an env without a probe it falls back to running the policy's mean action.
+
+The process runs at the lowest CPU priority, so on a busy machine it only uses time the
+trainer leaves idle, and a clip still in progress makes the next request be skipped rather
+than queued: rendering never stalls training.
 """
 
 from __future__ import annotations
@@ -23,9 +28,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ppg_core.records import BaseObserver, EpochRecord, RunInfo
+from ppg_core.simulator import Shape
 
 FrameSink = Callable[[int, int, bytes, int, int], None]
 """``(epoch, frame, png, update, env_steps)``."""
+
+PoseSink = Callable[[list[Shape], int, np.ndarray, float], None]
+"""``(shapes, epoch, body poses [frames, bodies, 7], seconds per frame)``, once per finished clip."""
 
 
 @dataclass(frozen=True)
@@ -34,6 +43,8 @@ class ClipRequest:
     update: int
     env_steps: int
     policy_state: dict[str, np.ndarray]
+    states: np.ndarray | None
+    """``[frames, state_size]`` recorded simulator states to replay, or None (run the policy)."""
 
 
 def encode_png(frame: np.ndarray) -> bytes:
@@ -72,27 +83,46 @@ def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, hidden
 
     from ppg_core.envs import quiet_native_output
     from ppg_core.networks import GaussianPolicy, NumpyActor
+    from ppg_core.simulator import probe_for
 
     torch.set_num_threads(1)
     env = _make_render_env(env_id, width, height, max_episode_steps)
+    with quiet_native_output():
+        env.reset(seed=0)  # pybullet builds the scene on the first reset
+    probe = probe_for(env)
+    shapes = probe.shapes() if probe is not None else []
+    seconds_per_frame = float(getattr(env.unwrapped, "dt", 1 / 60))
     policy = GaussianPolicy(obs_dim, act_dim, hidden_sizes, -0.5)
     while True:
         request: ClipRequest | None = requests.get()
         if request is None:
             break
-        policy.load_state_dict(
-            {name: torch.from_numpy(np.array(value)) for name, value in request.policy_state.items()}
-        )
-        actor = NumpyActor(policy)
-        with quiet_native_output():
-            observation, _ = env.reset(seed=request.epoch)
-        for frame in range(frames):
-            image = env.render()
+        poses: list[np.ndarray] = []
+
+        def send(frame: int, image: np.ndarray, request: ClipRequest = request) -> None:
             frames_out.put((request.epoch, frame, encode_png(np.asarray(image)), request.update, request.env_steps))
-            observation, _, terminated, truncated, _ = env.step(actor.mean(observation[None])[0])
-            if terminated or truncated:
-                break
-        frames_out.put((request.epoch, -1, b"", request.update, request.env_steps))  # clip done
+
+        if request.states is not None and probe is not None:
+            for frame, state in enumerate(request.states[:frames]):
+                probe.restore(state)  # the training episode's own moment
+                poses.append(probe.body_poses())
+                send(frame, env.render())
+        else:  # no recorded states: act with the policy's mean in this process's env
+            policy.load_state_dict(
+                {name: torch.from_numpy(np.array(value)) for name, value in request.policy_state.items()}
+            )
+            actor = NumpyActor(policy)
+            with quiet_native_output():
+                observation, _ = env.reset(seed=request.epoch)
+            for frame in range(frames):
+                if probe is not None:
+                    poses.append(probe.body_poses())
+                send(frame, env.render())
+                observation, _, terminated, truncated, _ = env.step(actor.mean(observation[None])[0])
+                if terminated or truncated:
+                    break
+        clip_poses = np.stack(poses) if poses else None
+        frames_out.put((request.epoch, -1, (shapes, clip_poses, seconds_per_frame), request.update, request.env_steps))
     env.close()
 
 
@@ -100,9 +130,18 @@ class RobotRenderer(BaseObserver):
     """Asks a render process for a clip every ``every_epochs`` epochs and hands frames to ``sink``."""
 
     def __init__(
-        self, sink: FrameSink, *, every_epochs: int = 10, frames: int = 100, width: int = 240, height: int = 180
+        self,
+        sink: FrameSink,
+        *,
+        every_epochs: int = 10,
+        frames: int = 100,
+        width: int = 240,
+        height: int = 180,
+        pose_sinks: list[PoseSink] | None = None,
     ) -> None:
         self.sink = sink
+        self.pose_sinks = pose_sinks or []
+        self.clips_from_states = 0
         self.every_epochs = every_epochs
         self.frames = frames
         self.width, self.height = width, height
@@ -154,7 +193,11 @@ class RobotRenderer(BaseObserver):
             if item is None:
                 return
             epoch, frame, png, update, env_steps = item
-            if frame < 0:
+            if frame < 0:  # clip done: its shapes and body poses ride on the last message
+                shapes, poses, seconds_per_frame = png
+                if poses is not None:
+                    for pose_sink in self.pose_sinks:
+                        pose_sink(shapes, epoch, poses, seconds_per_frame)
                 self._busy.clear()
                 continue
             self.sink(epoch, frame, png, update, env_steps)
@@ -168,7 +211,12 @@ class RobotRenderer(BaseObserver):
             return
         self._busy.set()
         self.clips_requested += 1
-        self._requests.put(ClipRequest(record.epoch, record.last_update, record.env_steps, dict(record.policy_state)))
+        states = record.simulator_states
+        if states is not None:
+            self.clips_from_states += 1
+        self._requests.put(
+            ClipRequest(record.epoch, record.last_update, record.env_steps, dict(record.policy_state), states)
+        )
 
     def wait_idle(self, timeout_secs: float) -> bool:
         """Wait for the clip in progress (tests use it; a real run never waits)."""

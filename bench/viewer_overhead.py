@@ -26,7 +26,7 @@ from ppg_core.records import QueuedObserver
 from ppg_core.trainer import Trainer
 
 
-def run(config: TrainConfig, *, live: bool, robot_every: int, robot_frames: int) -> float:
+def run(config: TrainConfig, *, live: bool) -> float:
     with tempfile.TemporaryDirectory() as folder:
         run_dir = Path(folder) / "run"
         viewer = RerunWebViewer.start(grpc_port=19876, web_port=19090) if live else None
@@ -34,7 +34,9 @@ def run(config: TrainConfig, *, live: bool, robot_every: int, robot_frames: int)
             recorder = RerunRecorder(run_dir / "run.rrd", grpc_url=viewer.grpc_url if viewer else None)
             observers = []
             if live:
-                observers.append(RobotRenderer(recorder.log_frame, every_epochs=robot_every, frames=robot_frames))
+                observers.append(
+                    RobotRenderer(recorder.log_frame, every_epochs=config.robot_every, frames=config.robot_frames)
+                )
             observers.append(QueuedObserver(recorder))
             Trainer(config, run_dir=run_dir, observers=observers).run()
         finally:
@@ -53,11 +55,12 @@ def main() -> None:
     parser.add_argument("--robot-every", type=int, default=10, help="the default of ppg-viz train")
     parser.add_argument("--robot-frames", type=int, default=100)
     args = parser.parse_args()
-    config = TrainConfig(env=args.env, epochs=args.epochs)
+    # Both runs record env 0's simulator states (the core does, whoever watches); only "on" renders them.
+    config = TrainConfig(env=args.env, epochs=args.epochs, robot_every=args.robot_every, robot_frames=args.robot_frames)
     on, off = [], []
     for _ in range(args.rounds):
-        on.append(run(config, live=True, robot_every=args.robot_every, robot_frames=args.robot_frames))
-        off.append(run(config, live=False, robot_every=args.robot_every, robot_frames=args.robot_frames))
+        on.append(run(config, live=True))
+        off.append(run(config, live=False))
     print(
         f"env {args.env}, {args.epochs} epochs per run, {args.rounds} rounds, robot clip every {args.robot_every} epochs"
     )

@@ -88,6 +88,13 @@ class TrainConfig:
     log_std_init: float = -0.5
     """Initial state-independent log std of the policy (std 0.607, entropy 0.919 per dimension)."""
 
+    robot_every: int = 10
+    """Every k-th epoch, env 0 records its simulator state after each of the first --robot-frames steps
+    (about 30 us a step), so the robot panel can replay the training episode (0: never)."""
+
+    robot_frames: int = 100
+    """How many steps of simulator state one robot clip holds."""
+
     checkpoint_every: int = 10
     """Keep a numbered checkpoint every this many epochs; the latest epoch is always kept as last.pt."""
 
@@ -177,6 +184,8 @@ class TrainConfig:
                 f"--target-kl must be > 0, got {self.target_kl} (pass --target-kl None to never stop early)",
             ),
             (any(size <= 0 for size in self.hidden_sizes), f"--hidden-sizes must be positive, got {self.hidden_sizes}"),
+            (self.robot_every < 0, f"--robot-every must be >= 0 (0: no robot clips), got {self.robot_every}"),
+            (self.robot_frames <= 0, f"--robot-frames must be positive, got {self.robot_frames}"),
             (self.checkpoint_every <= 0, f"--checkpoint-every must be positive, got {self.checkpoint_every}"),
             (self.batch_first_epochs < 0, f"--batch-first-epochs must be >= 0, got {self.batch_first_epochs}"),
             (self.batch_every_epochs <= 0, f"--batch-every-epochs must be positive, got {self.batch_every_epochs}"),

@@ -27,6 +27,8 @@ from typing import Literal
 import gymnasium as gym
 import numpy as np
 
+from ppg_core.simulator import SimulatorProbe, probe_for
+
 EnvFamily = Literal["bullet", "mujoco", "other"]
 
 # The paper's interaction budgets (Section "Experiments"): 4M for Bullet, 20M for MuJoCo.
@@ -144,15 +146,21 @@ class VectorStep:
     """``[E]`` bool: the time limit (bootstrap with V of the final observation)."""
     final_observations: np.ndarray
     """``[E, obs_dim]`` the last observation of the episodes that ended (rows of other envs are 0)."""
+    simulator_state: np.ndarray | None = None
+    """``[state_size]`` env 0's simulator state after this step (before any reset), while
+    :meth:`VectorEnv.record_states` asks for it; None otherwise."""
 
 
-def _step_env(env: gym.Env, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, np.ndarray | None]:
+def _step_env(
+    env: gym.Env, action: np.ndarray, probe: SimulatorProbe | None = None
+) -> tuple[np.ndarray, float, bool, bool, np.ndarray | None, np.ndarray | None]:
     observation, reward, terminated, truncated, _ = env.step(action)
+    state = probe.capture() if probe is not None else None  # the moment the step ended, before a reset
     final = None
     if terminated or truncated:
         final = observation
         observation, _ = env.reset()
-    return observation, float(reward), bool(terminated), bool(truncated), final
+    return observation, float(reward), bool(terminated), bool(truncated), final, state
 
 
 class _EnvGroup:
@@ -166,6 +174,15 @@ class _EnvGroup:
             )
         for env, seed in zip(self.envs, seeds, strict=True):
             env.action_space.seed(seed)
+        self._probe: SimulatorProbe | None = None
+        self._probe_checked = False
+        self._record_steps_left = 0
+
+    def record_states(self, steps: int) -> None:
+        """Capture the first env's simulator state after each of the next ``steps`` steps."""
+        if not self._probe_checked:
+            self._probe, self._probe_checked = probe_for(self.envs[0]), True
+        self._record_steps_left = steps if self._probe is not None else 0
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
         count = len(self.envs)
@@ -174,12 +191,21 @@ class _EnvGroup:
         rewards = np.empty(count)
         terminated = np.zeros(count, dtype=bool)
         truncated = np.zeros(count, dtype=bool)
+        recording = self._record_steps_left > 0
+        state = None
         for index, env in enumerate(self.envs):
-            observation, rewards[index], terminated[index], truncated[index], final = _step_env(env, actions[index])
+            probe = self._probe if recording and index == 0 else None
+            observation, rewards[index], terminated[index], truncated[index], final, captured = _step_env(
+                env, actions[index], probe
+            )
             observations[index] = observation
             if final is not None:
                 finals[index] = final
-        return observations, rewards, terminated, truncated, finals
+            if captured is not None:
+                state = captured
+        if recording:
+            self._record_steps_left -= 1
+        return observations, rewards, terminated, truncated, finals, state
 
     def close(self) -> None:
         for env in self.envs:
@@ -194,6 +220,8 @@ def _worker(connection: Connection, env_id: str, max_episode_steps: int, seeds: 
             command, payload = connection.recv()
             if command == "step":
                 connection.send(("ok", group.step(payload)))
+            elif command == "record":  # no answer: the next step's answers carry the states
+                group.record_states(payload)
             elif command == "close":
                 group.close()
                 connection.send(("ok", None))
@@ -254,6 +282,15 @@ class VectorEnv:
         """The envs each worker steps together (one group in-process)."""
         return self._slices if self._local is None else [slice(0, self.num_envs)]
 
+    def record_states(self, steps: int) -> None:
+        """Make env 0 capture its simulator state after each of its next ``steps`` steps; the
+        states come back in :attr:`VectorStep.simulator_state` of group 0. Envs without a
+        probe (:func:`ppg_core.simulator.probe_for`) record nothing."""
+        if self._local is not None:
+            self._local.record_states(steps)
+        else:
+            self._connections[0].send(("record", steps))
+
     def send(self, group: int, actions: np.ndarray) -> None:
         """Start stepping one group's envs with ``actions [group size, act_dim]``."""
         if self._local is not None:
@@ -280,11 +317,10 @@ class VectorEnv:
         for index, part in enumerate(groups):
             self.send(index, actions[part])
         results: dict[int, VectorStep] = dict(self.receive() for _ in groups)
+        arrays = [name for name in VectorStep.__dataclass_fields__ if name != "simulator_state"]
         return VectorStep(
-            *(
-                np.concatenate([getattr(results[index], name) for index in range(len(groups))])
-                for name in VectorStep.__dataclass_fields__
-            )
+            *(np.concatenate([getattr(results[index], name) for index in range(len(groups))]) for name in arrays),
+            simulator_state=results[0].simulator_state,
         )
 
     def close(self) -> None:

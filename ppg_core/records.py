@@ -135,6 +135,10 @@ class EpochRecord:
     policy_state: dict[str, np.ndarray]
     """The policy's parameters after this epoch's update (read-only copies): what a robot
     renderer or an offline analysis needs to run the current policy."""
+    simulator_states: np.ndarray | None = None
+    """``[steps, state_size]`` env 0's simulator state after each of the epoch's first
+    ``robot_frames`` steps, on the epochs that record them (:mod:`ppg_core.simulator`);
+    None on the others or for an env without a probe."""
 
     @property
     def return_mean(self) -> float:

@@ -67,6 +67,8 @@ class Rollout:
     episode_returns: np.ndarray
     """``[episodes]`` raw returns of the episodes that ended in this roll-out."""
     episode_lengths: np.ndarray
+    simulator_states: np.ndarray | None = None
+    """``[steps, state_size]`` env 0's recorded simulator states, if the roll-out recorded them."""
 
 
 def collect_rollout(
@@ -99,6 +101,7 @@ def collect_rollout(
     episode_index = np.empty((steps_per_env, num_envs), dtype=np.int64)
     last_observations = np.empty((num_envs, obs_dim), dtype=np.float32)
     ended: list[tuple[int, int, float, int]] = []  # (t, env, return, length)
+    states: list[np.ndarray] = []  # group 0 answers in step order, so these are in t order
     groups = envs.groups
     steps_done = [0] * len(groups)
 
@@ -121,6 +124,8 @@ def collect_rollout(
             and np.isfinite(step.final_observations).all()
         ):
             raise NonFiniteError(f"the env returned a NaN or inf observation or reward at roll-out step {t}")
+        if step.simulator_state is not None:
+            states.append(step.simulator_state)
         rewards[t, part] = step.rewards
         terminated[t, part] = step.terminated
         truncated[t, part] = step.truncated
@@ -152,4 +157,5 @@ def collect_rollout(
         episode_index=episode_index,
         episode_returns=np.asarray([episode[2] for episode in ended]),
         episode_lengths=np.asarray([episode[3] for episode in ended], dtype=np.int64),
+        simulator_states=np.stack(states) if states else None,
     )

@@ -274,6 +274,8 @@ class Trainer:
         # Line 3-4: pi_old <- pi, and collect the roll-out with it.
         actor = NumpyActor(self.policy)
         rng = np.random.default_rng([config.seed, self.epoch, 1])
+        if config.robot_every and self.epoch % config.robot_every == 0:
+            envs.record_states(config.robot_frames)  # for the robot clips: cheap, and off the render path
         rollout = collect_rollout(envs, actor, observations, tracker, config.steps_per_env, rng)
         steps = rollout.rewards.size
         self.env_steps += steps
@@ -311,6 +313,7 @@ class Trainer:
             policy_state={
                 name: frozen_array(value.detach().numpy().copy()) for name, value in self.policy.state_dict().items()
             },
+            simulator_states=None if rollout.simulator_states is None else frozen_array(rollout.simulator_states),
         )
         self.files.append_epoch(record)
         numbered = self.epoch % config.checkpoint_every == 0 or self.epoch == self.total_epochs

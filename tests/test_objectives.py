@@ -145,7 +145,9 @@ def test_the_snapshots_two_way_kl_is_the_same_sum_as_gaussian_kl() -> None:
     forward, reverse = _kl_both_ways(mean, log_std, mean_old, log_std_old)
     assert forward.item() == pytest.approx(gaussian_kl(mean, log_std, mean_old, log_std_old).item(), rel=1e-5)
     assert reverse.item() == pytest.approx(gaussian_kl(mean_old, log_std_old, mean, log_std).item(), rel=1e-5)
-    assert forward.item() != pytest.approx(reverse.item(), rel=1e-3), "KL is not symmetric: the test can tell them apart"
+    assert forward.item() != pytest.approx(reverse.item(), rel=1e-3), (
+        "KL is not symmetric: the test can tell them apart"
+    )
 
 
 @settings(max_examples=50, deadline=None)

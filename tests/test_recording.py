@@ -49,6 +49,8 @@ def short_run(request, tmp_path_factory):
         num_envs=2,
         max_iterations=12,
         value_iterations=3,
+        robot_every=1,
+        robot_frames=5,
     )
 
     class WaitForClips(Recorder):

@@ -164,17 +164,22 @@ class ControlRoom(BaseObserver):
             self._show_status()
             if record is None or record.update == self._shown_update:
                 continue
-            self._shown_update = record.update
-            show_plane(self.plane, record.advantages, record.log_ratio, record_lines(record, self._algo))
-            counts, stats = record.stats.counts, record.stats
-            upper, lower = counts.clipped(clip_rule_of(self._algo))  # type: ignore[arg-type]
-            self.counts.content = (
-                f"| Q1 | Q2 | Q3 | Q4 | on axis | clipped upper | clipped lower |\n|---|---|---|---|---|---|---|\n"
-                f"| {counts.q1} | {counts.q2} | {counts.q3} | {counts.q4} | {counts.axis} | {upper} | {lower} |\n\n"
-                f"L {stats.objective:+.5f} (pos {stats.objective_pos:+.5f}, neg {stats.objective_neg:+.5f}), "
-                f"kl k1 {stats.kl_k1:+.5f}, exact {stats.kl_exact:.5f}, entropy {stats.entropy:.4f}"
-            )
-            self.frames_shown += 1
+            self.show_record(record)
+
+    def show_record(self, record: IterationRecord) -> None:
+        """Draw one snapshot: the plane, its counts and its statistics."""
+        self._shown_update = record.update
+        show_plane(self.plane, record.advantages, record.log_ratio, record_lines(record, self._algo))
+        counts, stats = record.stats.counts, record.stats
+        upper, lower = counts.clipped(clip_rule_of(self._algo))  # type: ignore[arg-type]
+        self.counts.content = (
+            f"| Q1 | Q2 | Q3 | Q4 | on axis | clipped upper | clipped lower |\n|---|---|---|---|---|---|---|\n"
+            f"| {counts.q1} | {counts.q2} | {counts.q3} | {counts.q4} | {counts.axis} | {upper} | {lower} |\n\n"
+            f"update {record.update}: L {stats.objective:+.5f} (pos {stats.objective_pos:+.5f}, "
+            f"neg {stats.objective_neg:+.5f}), kl k1 {stats.kl_k1:+.5f}, exact {stats.kl_exact:.5f}, "
+            f"entropy {stats.entropy:.4f}"
+        )
+        self.frames_shown += 1
 
     def show_robot_clip(self, shapes, epoch: int, body_poses, seconds_per_frame: float) -> None:
         """A robot renderer's pose sink: play the clip's body poses in the 3D scene."""

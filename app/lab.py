@@ -116,6 +116,8 @@ class WhatIfLab:
         self.epoch_input.options = options
         if current in options:
             self.epoch_input.value = current
+        if epochs and self.kept is None and not self._work_lock.locked():
+            self._start(lambda: self.load(epochs[0]))  # show something at once: the first kept epoch
         return epochs
 
     def _start(self, work) -> None:

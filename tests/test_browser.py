@@ -102,6 +102,12 @@ def screenshot_of_viewer(url: str, name: str, *, wait_secs: float = 45.0, min_cl
     return image
 
 
+def robot_pixels(image: np.ndarray) -> int:
+    """Saturated pixels: the robot's coloured parts, on the scene's white and grey background."""
+    spread = image.max(axis=-1).astype(np.int16) - image.min(axis=-1)
+    return int((spread > 60).sum())
+
+
 def assert_shows_the_plane(image: np.ndarray) -> None:
     colours = len(np.unique(image.reshape(-1, 3), axis=0))
     assert colours > 50, f"blank-looking canvas: {colours} colours"
@@ -145,7 +151,8 @@ def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> Non
 
     process = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "400",
-         "--steps-per-epoch", "400", "--num-envs", "2", "--no-viewer", "--no-robot", "--control-port", "18181",
+         "--steps-per-epoch", "400", "--num-envs", "2", "--no-viewer", "--robot-every", "1", "--robot-frames", "30",
+         "--control-port", "18181",
          "--out", str(tmp_path / "run")],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )  # fmt: skip
@@ -180,9 +187,71 @@ def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> Non
             first.get_by_role("button", name="pause").click()
             expect(second.get_by_text("status: paused").first).to_be_visible(timeout=15_000)
             first.screenshot(path=str(ARTIFACTS / "control_room.png"), full_page=True)
+            # The robot is drawn in the 3D scene from its body poses (the panel covers the right side).
+            scene = np.asarray(Image.open(io.BytesIO(first.screenshot())).convert("RGB"))[:, :900]
+            assert robot_pixels(scene) > 500, "no robot in the 3D scene"
+            # The what-if lab loads the first kept epoch as soon as the run has written one.
+            first.get_by_role("button", name="resume").click()
+            first.get_by_text("what-if lab", exact=True).first.click(force=True)
+            expect(first.get_by_text("record reproduced").first).to_be_visible(timeout=90_000)
+            first.get_by_role("button", name="re-run the epoch").click()
+            expect(first.get_by_text("re-ran").first).to_be_visible(timeout=60_000)
+            first.screenshot(path=str(ARTIFACTS / "whatif_lab.png"), full_page=True)
             browser.close()
         assert process.poll() is None, "the run goes on after a refused value"
     finally:
         stop(process)
     events = (tmp_path / "run" / "events.jsonl").read_text() if (tmp_path / "run" / "events.jsonl").exists() else ""
     assert '"kind": "control"' not in events, "the refused bound was never applied"
+
+
+def test_lesson_page_starts_in_seconds_and_teaches(tmp_path: Path) -> None:
+    from playwright.sync_api import expect, sync_playwright
+
+    started = time.monotonic()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "demo", "--no-open", "--port", "18990"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        assert process.stdout is not None
+        match = re.search(r"lessons: (http://127\.0\.0\.1:\d+/)", process.stdout.readline())
+        assert match is not None, "no lesson URL printed"
+        startup_secs = time.monotonic() - started
+        assert startup_secs < 30, f"the demo took {startup_secs:.1f} s to start"
+        ARTIFACTS.mkdir(exist_ok=True)
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
+            page = browser.new_page(viewport={"width": 1500, "height": 2400})
+            page.goto(match.group(1))
+            expect(page.get_by_text("1 of 6: The four quadrants").first).to_be_visible(timeout=60_000)
+            expect(page.get_by_text("PPG iteration 80: Q1").first).to_be_visible(timeout=60_000)
+            page.wait_for_timeout(2000)
+            image = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
+            assert class_coloured_pixels(image) >= 200, "the lesson's plane is not drawn"
+            page.screenshot(path=str(ARTIFACTS / "lesson.png"))
+            page.get_by_role("button", name="next").click()
+            expect(page.get_by_text("2 of 6: Iteration 0").first).to_be_visible(timeout=30_000)
+            expect(page.get_by_text("4000 of 4000 samples on the axis").first).to_be_visible(timeout=30_000)
+            for _ in range(2):
+                page.get_by_role("button", name="next").click()
+            expect(page.get_by_text("4 of 6: PPG iterations").first).to_be_visible(timeout=30_000)
+            caption = re.compile(r"PPG iteration 80 of 80: (\d+) samples clipped")
+            expect(page.get_by_text(caption).first).to_be_visible(timeout=30_000)
+            before = int(caption.search(page.get_by_text(caption).first.inner_text()).group(1))
+            # Dragging u_b (here: typing into the slider's box) re-runs the iterations under it.
+            label = "u_b (drag)"
+            box = page.locator(
+                f"xpath=//*[contains(., '{label}') and not(*[contains(., '{label}')])]"
+                "/following::input[not(@type='hidden')][1]"
+            )
+            box.fill("0.05")
+            box.press("Enter")
+            expect(page.get_by_text(caption).first).not_to_have_text(re.compile(rf": {before} samples"), timeout=30_000)
+            after = int(caption.search(page.get_by_text(caption).first.inner_text()).group(1))
+            assert after > before, f"u_b 0.05 clips {after}, u_b 0.2 clipped {before}"
+            expect(page.get_by_text("PPG clips (u_b / l_b)").first).to_be_visible()
+            page.screenshot(path=str(ARTIFACTS / "lesson_ppg_iterations.png"))
+            browser.close()
+    finally:
+        stop(process)

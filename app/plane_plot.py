@@ -116,12 +116,24 @@ def plane_series(highlight_label: str | None = None) -> tuple[uplot.Series, ...]
     return tuple(series)
 
 
-def plane_scales(log_ratio: np.ndarray, lines: PlaneLines) -> dict[str, uplot.Scale]:
-    """A symmetric d range that holds every point and both clip lines."""
+def plane_scales(
+    log_ratio: np.ndarray, lines: PlaneLines, advantages: np.ndarray | None = None
+) -> dict[str, uplot.Scale]:
+    """Fixed ranges: a symmetric d range that holds every point and both rules' lines, and
+    the A range of the points (the page's auto-ranging misreads the x column at times)."""
     finite = [abs(value) for value in (*lines.lines("ppg"), *lines.lines("ppo")) if math.isfinite(value)]
     largest = float(np.max(np.abs(log_ratio))) if np.asarray(log_ratio).size else 0.0
     limit = max(0.25, 1.1 * largest, 1.15 * max(finite, default=0.0))
-    return {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=False, range=(-limit, limit))}
+    if advantages is None or np.asarray(advantages).size == 0:
+        low, high = -3.0, 3.0
+    else:
+        low, high = float(np.min(advantages)), float(np.max(advantages))
+        pad = 0.05 * max(high - low, 1e-3)
+        low, high = min(low - pad, -0.5), max(high + pad, 0.5)  # keep the axis A = 0 in view
+    return {
+        "x": uplot.Scale(time=False, auto=False, range=(low, high)),
+        "y": uplot.Scale(auto=False, range=(-limit, limit)),
+    }
 
 
 def add_plane(gui, title: str, lines: PlaneLines, *, aspect: float = 1.3, highlight_label: str | None = None):
@@ -145,7 +157,7 @@ def show_plane(
     if highlight is None and len(handle.series) > 12:
         highlight = np.zeros(np.asarray(advantages).shape[0], dtype=bool)
     handle.data = plane_columns(advantages, log_ratio, lines, highlight=highlight)
-    handle.scales = plane_scales(log_ratio, lines)
+    handle.scales = plane_scales(log_ratio, lines, advantages)
 
 
 def add_curves(gui, title: str, labels: tuple[str, ...], colours: tuple[str, ...], *, x_label: str = "iteration"):

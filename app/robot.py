@@ -103,9 +103,18 @@ def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, hidden
             frames_out.put((request.epoch, frame, encode_png(np.asarray(image)), request.update, request.env_steps))
 
         if request.states is not None and probe is not None:
-            for frame, state in enumerate(request.states[:frames]):
+            states = request.states[:frames]
+            # Body poses first (under a millisecond a state), so the 3D view gets the clip at
+            # once even when the machine is busy; then the frames (about 25 ms each).
+            for state in states:
                 probe.restore(state)  # the training episode's own moment
                 poses.append(probe.body_poses())
+            frames_out.put(
+                (request.epoch, -2, (shapes, np.stack(poses), seconds_per_frame), request.update, request.env_steps)
+            )
+            poses = []
+            for frame, state in enumerate(states):
+                probe.restore(state)
                 send(frame, env.render())
         else:  # no recorded states: act with the policy's mean in this process's env
             policy.load_state_dict(
@@ -193,12 +202,13 @@ class RobotRenderer(BaseObserver):
             if item is None:
                 return
             epoch, frame, png, update, env_steps = item
-            if frame < 0:  # clip done: its shapes and body poses ride on the last message
+            if frame == -2 or (frame == -1 and png[1] is not None):  # a clip's shapes and body poses
                 shapes, poses, seconds_per_frame = png
-                if poses is not None:
-                    for pose_sink in self.pose_sinks:
-                        pose_sink(shapes, epoch, poses, seconds_per_frame)
+                for pose_sink in self.pose_sinks:
+                    pose_sink(shapes, epoch, poses, seconds_per_frame)
+            if frame == -1:  # clip done
                 self._busy.clear()
+            if frame < 0:
                 continue
             self.sink(epoch, frame, png, update, env_steps)
             self.frames_logged += 1

@@ -19,6 +19,7 @@ PPG-NCLIP) iterations.
 from __future__ import annotations
 
 import math
+import sys
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
@@ -43,8 +44,18 @@ from ppg_core.objectives import (
 from ppg_core.records import Settings
 from ppg_core.whatif import KeptEpoch, load_kept_epoch, rerun_epoch
 
-DEMO_BATCH_PATH: Final[Path] = Path(__file__).resolve().parents[1] / "assets" / "demo_batch_ant.pt"
-"""The bundled batch, next to the package in the repository (see :mod:`app.make_demo_batch`)."""
+
+def _bundled(name: str) -> Path:
+    """An asset: in the repository's ``assets/`` (a checkout or an editable install), else
+    where a wheel puts it (``<prefix>/share/ppg-viz/assets``, pyproject's data-files)."""
+    in_repository = Path(__file__).resolve().parents[1] / "assets" / name
+    if in_repository.exists():
+        return in_repository
+    return Path(sys.prefix) / "share" / "ppg-viz" / "assets" / name
+
+
+DEMO_BATCH_PATH: Final[Path] = _bundled("demo_batch_ant.pt")
+"""The bundled batch (see :mod:`app.make_demo_batch`)."""
 
 LESSON_ITERATIONS: Final[int] = 80
 """n of Algorithm 1 for PPG and PPO: every lesson that iterates runs the paper's 80 steps."""

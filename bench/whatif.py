@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from ppg_core.config import TrainConfig
-from ppg_core.networks import GaussianPolicy
+from ppg_core.networks import GaussianPolicy, adam
 from ppg_core.objectives import surrogate
 from ppg_core.trainer import Trainer
 from ppg_core.whatif import load_kept_epoch, rerun_epoch
@@ -28,7 +28,7 @@ def bare_loop(kept, iterations: int) -> float:
     state = kept.state
     policy = GaussianPolicy(state["obs_dim"], state["act_dim"], tuple(state["hidden_sizes"]), -0.5)
     policy.load_state_dict(state["policy"])
-    optimizer = torch.optim.Adam(policy.parameters(), lr=kept.settings.pi_lr)
+    optimizer = adam(policy.parameters(), lr=kept.settings.pi_lr)
     started = time.perf_counter()
     for _ in range(iterations):
         objective = surrogate(

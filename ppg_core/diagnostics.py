@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ppg_core.objectives import (
@@ -17,7 +18,7 @@ from ppg_core.objectives import (
     kl_k1,
     kl_k3,
     mean_log_ratio,
-    plane_count_tensor,
+    plane_counts,
 )
 
 
@@ -70,7 +71,7 @@ def plane_statistics(
     with torch.no_grad():
         count = adv.shape[0]
         right = adv >= 0
-        kl_forward, kl_reverse = _kl_both_ways(mean, log_std, mean_old, log_std_old)
+        mean_gap = (mean - mean_old).square().mean(dim=0) if log_std.dim() == 1 else None
         scalars = torch.stack(
             [
                 (terms * right).sum() / count,
@@ -78,17 +79,20 @@ def plane_statistics(
                 kl_k1(log_ratio),
                 mean_log_ratio(log_ratio),
                 kl_k3(log_ratio),
-                kl_forward,
-                kl_reverse,
-                gaussian_entropy(log_std),
             ]
         )
-        counts = plane_count_tensor(adv, log_ratio, upper=upper, lower=lower, clip_ratio=clip_ratio)
-        # One host sync for every number of the snapshot (float64 holds the int counts exactly).
-        values = torch.cat([scalars.double(), counts.double()]).tolist()
-    objective_pos, objective_neg, k1, mean_d, k3, exact, exact_reverse, entropy = values[:8]
+        # One host sync for the snapshot: the scalars and the [act_dim] vectors the KL needs.
+        objective_pos, objective_neg, k1, mean_d, k3 = scalars.tolist()
+        if mean_gap is not None:
+            exact, exact_reverse = _kl_both_ways(
+                mean_gap.cpu().numpy(), log_std.cpu().numpy(), log_std_old.cpu().numpy()
+            )
+        else:  # a state-dependent std: the general form, per state
+            exact = gaussian_kl(mean, log_std, mean_old, log_std_old).item()
+            exact_reverse = gaussian_kl(mean_old, log_std_old, mean, log_std).item()
+        entropy = gaussian_entropy(log_std).item()
     return PlaneStatistics(
-        counts=PlaneCounts(*(int(value) for value in values[8:])),
+        counts=plane_counts(adv, log_ratio, upper=upper, lower=lower, clip_ratio=clip_ratio),
         objective_pos=objective_pos,
         objective_neg=objective_neg,
         objective=objective_pos + objective_neg,
@@ -101,19 +105,16 @@ def plane_statistics(
     )
 
 
-def _kl_both_ways(
-    mean: torch.Tensor, log_std: torch.Tensor, mean_old: torch.Tensor, log_std_old: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``KL(pi || pi_old)`` and ``KL(pi_old || pi)``, averaged over states, from one pass over the means.
+def _kl_both_ways(mean_gap: np.ndarray, log_std: np.ndarray, log_std_old: np.ndarray) -> tuple[float, float]:
+    """``KL(pi || pi_old)`` and ``KL(pi_old || pi)``, averaged over states, for a state-independent log std.
 
-    With a state-independent log std (the paper's policy) the squared mean gap can be
-    averaged over states first, so both directions cost one ``[N, act_dim]`` pass instead
-    of two; it is the same sum as :func:`ppg_core.objectives.gaussian_kl`, reordered.
+    With the paper's policy (log std a parameter, not a function of the state) the squared
+    mean gap can be averaged over states first (``mean_gap [act_dim]``), so both directions
+    cost one ``[N, act_dim]`` pass; it is the sum of :func:`ppg_core.objectives.gaussian_kl`,
+    reordered, done in float64 on ``act_dim`` numbers.
     """
-    if log_std.dim() != 1 or log_std_old.dim() != 1:
-        return gaussian_kl(mean, log_std, mean_old, log_std_old), gaussian_kl(mean_old, log_std_old, mean, log_std)
-    mean_gap = (mean - mean_old).square().mean(dim=0)  # [act_dim]
+    mean_gap, log_std, log_std_old = (np.asarray(value, dtype=np.float64) for value in (mean_gap, log_std, log_std_old))
     log_gap = log_std - log_std_old
-    forward = 0.5 * (torch.exp(2.0 * log_gap) + mean_gap * torch.exp(-2.0 * log_std_old) - 1.0) - log_gap
-    reverse = 0.5 * (torch.exp(-2.0 * log_gap) + mean_gap * torch.exp(-2.0 * log_std) - 1.0) + log_gap
-    return forward.sum(), reverse.sum()
+    forward = 0.5 * (np.exp(2.0 * log_gap) + mean_gap * np.exp(-2.0 * log_std_old) - 1.0) - log_gap
+    reverse = 0.5 * (np.exp(-2.0 * log_gap) + mean_gap * np.exp(-2.0 * log_std) - 1.0) + log_gap
+    return float(forward.sum()), float(reverse.sum())

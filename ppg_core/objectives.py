@@ -278,44 +278,42 @@ class PlaneCounts:
         return 0, 0
 
 
-def plane_count_tensor(
-    adv: torch.Tensor, log_ratio: torch.Tensor, *, upper: float, lower: float, clip_ratio: float
-) -> torch.Tensor:
-    """The nine numbers of :class:`PlaneCounts`, in its field order, as one int64 tensor.
-
-    Kept on the device so a caller can fetch them with its other scalars in one host sync.
-    Quadrants come from one bincount of (side, sign of d) rather than nine masks: the
-    counting runs every snapshot, 80 times an epoch.
-    """
-    right = adv >= 0
-    # 0..5 = (left, right) x (d < 0, d == 0, d > 0)
-    cell = (torch.sign(log_ratio) + 1).long() + 3 * right.long()
-    cells = torch.bincount(cell, minlength=6)
-    ppo_upper, ppo_lower = ppo_clip_lines(clip_ratio)
-    right_d = torch.where(right, log_ratio, -math.inf)  # d of A >= 0 samples, -inf elsewhere
-    left_d = torch.where(right, math.inf, log_ratio)  # d of A < 0 samples, +inf elsewhere
-    return torch.stack(
-        [
-            cells[5],  # Q1: A >= 0, d > 0
-            cells[2],  # Q2: A < 0, d > 0
-            cells[0],  # Q3: A < 0, d < 0
-            cells[3],  # Q4: A >= 0, d < 0
-            cells[1] + cells[4],  # on the axis, d == 0
-            (right_d > upper).sum(),
-            (left_d < lower).sum(),
-            (right_d > ppo_upper).sum(),
-            (left_d < ppo_lower).sum(),
-        ]
-    )
-
-
 def plane_counts(
-    adv: torch.Tensor, log_ratio: torch.Tensor, *, upper: float, lower: float, clip_ratio: float
+    adv: torch.Tensor | np.ndarray,
+    log_ratio: torch.Tensor | np.ndarray,
+    *,
+    upper: float,
+    lower: float,
+    clip_ratio: float,
 ) -> PlaneCounts:
     """Count the plane's points by quadrant, and the clipped ones under both PPG's and PPO's rule.
 
+    Counted in numpy on the host (one copy of two ``[N]`` vectors): the counting runs every
+    snapshot, 80 times an epoch, and numpy's small-array operations cost a third of torch's.
+    Quadrants come from one bincount of (side, sign of d).
+
     Args:
-        adv, log_ratio: ``[N]`` tensors.
+        adv, log_ratio: ``[N]`` tensors or arrays.
     """
-    values = plane_count_tensor(adv, log_ratio, upper=upper, lower=lower, clip_ratio=clip_ratio).tolist()
-    return PlaneCounts(*values)
+    adv, log_ratio = _host(adv), _host(log_ratio)
+    right = adv >= 0
+    # 0..5 = (left, right) x (d < 0, d == 0, d > 0)
+    cells = np.bincount((np.sign(log_ratio) + 1).astype(np.intp) + 3 * right, minlength=6)
+    ppo_upper, ppo_lower = ppo_clip_lines(clip_ratio)
+    right_d = np.where(right, log_ratio, -np.inf)  # d of A >= 0 samples, -inf elsewhere
+    left_d = np.where(right, np.inf, log_ratio)  # d of A < 0 samples, +inf elsewhere
+    return PlaneCounts(
+        q1=int(cells[5]),  # A >= 0, d > 0
+        q2=int(cells[2]),  # A < 0, d > 0
+        q3=int(cells[0]),  # A < 0, d < 0
+        q4=int(cells[3]),  # A >= 0, d < 0
+        axis=int(cells[1] + cells[4]),  # d == 0
+        ppg_clip_upper=int(np.count_nonzero(right_d > upper)),
+        ppg_clip_lower=int(np.count_nonzero(left_d < lower)),
+        ppo_clip_upper=int(np.count_nonzero(right_d > ppo_upper)),
+        ppo_clip_lower=int(np.count_nonzero(left_d < ppo_lower)),
+    )
+
+
+def _host(values: torch.Tensor | np.ndarray) -> np.ndarray:
+    return values.detach().cpu().numpy() if isinstance(values, torch.Tensor) else np.asarray(values)

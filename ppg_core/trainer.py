@@ -24,7 +24,7 @@ from ppg_core.control import Control
 from ppg_core.diagnostics import PlaneStatistics
 from ppg_core.envs import DEFAULT_TOTAL_STEPS, VectorEnv, env_family, env_spaces
 from ppg_core.gae import gae_advantages, normalise
-from ppg_core.networks import GaussianPolicy, NumpyActor, ValueFunction
+from ppg_core.networks import GaussianPolicy, NumpyActor, ValueFunction, adam
 from ppg_core.objectives import clip_rule_of, gaussian_log_prob
 from ppg_core.policy_update import PolicyBatch, PolicyUpdate, Snapshot, as_numpy, policy_iterations
 from ppg_core.records import (
@@ -125,8 +125,8 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.policy = GaussianPolicy(self.obs_dim, self.act_dim, config.hidden_sizes, config.log_std_init)
         self.value = ValueFunction(self.obs_dim, config.hidden_sizes)
-        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.pi_lr)
-        self.value_optimizer = torch.optim.Adam(self.value.parameters(), lr=config.vf_lr)
+        self.policy_optimizer = adam(self.policy.parameters(), lr=config.pi_lr)
+        self.value_optimizer = adam(self.value.parameters(), lr=config.vf_lr)
         self.settings = settings_from(config)
         self.epoch = 0
         self.update = 0

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from ppg_core.config import ConfigError
-from ppg_core.networks import GaussianPolicy
+from ppg_core.networks import GaussianPolicy, adam
 from ppg_core.objectives import Algorithm
 from ppg_core.policy_update import PolicyBatch, Snapshot, policy_iterations
 from ppg_core.records import Settings
@@ -61,7 +61,7 @@ def rerun_epoch(kept: KeptEpoch, *, algo: Algorithm | None = None, **changes: An
     settings = dataclasses.replace(kept.settings, **changes)
     policy = GaussianPolicy(state["obs_dim"], state["act_dim"], tuple(state["hidden_sizes"]), -0.5)
     policy.load_state_dict(state["policy"])
-    optimizer = torch.optim.Adam(policy.parameters(), lr=settings.pi_lr)
+    optimizer = adam(policy.parameters(), lr=settings.pi_lr)
     # A copy: Adam's load_state_dict keeps the given tensors and step() updates them in
     # place, which would make a second re-run of the same kept epoch start from the first's end.
     optimizer.load_state_dict(copy.deepcopy(state["policy_optimizer"]))

@@ -142,12 +142,11 @@ def test_the_snapshots_two_way_kl_is_the_same_sum_as_gaussian_kl() -> None:
     generator = torch.Generator().manual_seed(5)
     mean, mean_old = torch.randn(500, 4, generator=generator), torch.randn(500, 4, generator=generator)
     log_std, log_std_old = torch.tensor([-0.5, -0.2, 0.1, 0.3]), torch.tensor([-0.4, -0.6, 0.0, 0.2])
-    forward, reverse = _kl_both_ways(mean, log_std, mean_old, log_std_old)
-    assert forward.item() == pytest.approx(gaussian_kl(mean, log_std, mean_old, log_std_old).item(), rel=1e-5)
-    assert reverse.item() == pytest.approx(gaussian_kl(mean_old, log_std_old, mean, log_std).item(), rel=1e-5)
-    assert forward.item() != pytest.approx(reverse.item(), rel=1e-3), (
-        "KL is not symmetric: the test can tell them apart"
-    )
+    mean_gap = (mean - mean_old).square().mean(dim=0).numpy()
+    forward, reverse = _kl_both_ways(mean_gap, log_std.numpy(), log_std_old.numpy())
+    assert forward == pytest.approx(gaussian_kl(mean, log_std, mean_old, log_std_old).item(), rel=1e-5)
+    assert reverse == pytest.approx(gaussian_kl(mean_old, log_std_old, mean, log_std).item(), rel=1e-5)
+    assert forward != pytest.approx(reverse, rel=1e-3), "KL is not symmetric: the test can tell them apart"
 
 
 @settings(max_examples=50, deadline=None)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from app.robot import RobotRenderer
 from ppg_core.config import TrainConfig
@@ -58,11 +61,12 @@ def test_recorded_states_are_the_training_episode(tmp_path, env_id: str) -> None
     env.close()
 
 
-def test_the_renderer_replays_recorded_states_and_hands_out_body_poses(tmp_path) -> None:
-    frames: list[tuple[int, int]] = []
+@pytest.mark.parametrize("env_id", ["HopperBulletEnv-v0", "Hopper-v5"])
+def test_the_renderer_replays_recorded_states_and_hands_out_body_poses(tmp_path, env_id: str) -> None:
+    frames: list[tuple[int, int, bytes]] = []
     clips: list[tuple[int, np.ndarray, int]] = []
     renderer = RobotRenderer(
-        lambda epoch, frame, png, update, steps: frames.append((epoch, frame)),
+        lambda epoch, frame, png, update, steps: frames.append((epoch, frame, png)),
         every_epochs=2,
         frames=25,
         width=80,
@@ -75,12 +79,14 @@ def test_the_renderer_replays_recorded_states_and_hands_out_body_poses(tmp_path)
             renderer.wait_idle(60)
 
     recorder = Recorder()
-    config = TrainConfig(env="HopperBulletEnv-v0", epochs=3, steps_per_epoch=120, num_envs=2, max_iterations=3,
+    config = TrainConfig(env=env_id, epochs=3, steps_per_epoch=120, num_envs=2, max_iterations=3,
                          value_iterations=2, robot_every=2, robot_frames=25)  # fmt: skip
     Trainer(config, run_dir=tmp_path / "run", observers=[recorder, renderer, WaitForClips()]).run()
     assert renderer.clips_requested == 2 and renderer.clips_from_states == 2
     assert [epoch for epoch, _, _ in clips] == [0, 2]
-    assert sorted({epoch for epoch, _ in frames}) == [0, 2] and len(frames) == 50
+    assert sorted({epoch for epoch, _, _ in frames}) == [0, 2] and len(frames) == 50
+    first, last = (np.asarray(Image.open(io.BytesIO(frames[index][2]))) for index in (0, 24))
+    assert first.shape[:2] == (60, 80) and np.abs(first.astype(int) - last).mean() > 0.5, "the clip moves"
     _, poses, shapes = clips[0]
     assert poses.shape[0] == 25 and poses.shape[2] == 7 and shapes > 0
     assert np.abs(np.diff(poses[:, 0, :3], axis=0)).max() > 0, "the torso moves during the clip"

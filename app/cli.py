@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -67,8 +69,23 @@ class TrainCommand:
     --robot-frames set which epochs and how many steps)."""
 
 
+def exit_within(seconds: float, code: int) -> None:
+    """Make sure the process ends ``seconds`` from now even if a clean-up step hangs: the run
+    folder is complete after every epoch, so nothing is lost that a clean exit would keep."""
+
+    def give_up() -> None:
+        print(f"ppg-viz: clean-up took over {seconds:.0f} s; exiting", file=sys.stderr, flush=True)
+        os._exit(code)
+
+    timer = threading.Timer(seconds, give_up)
+    timer.daemon = True
+    timer.start()
+
+
 def raise_keyboard_interrupt(signum: int, frame: FrameType | None) -> None:
-    """SIGTERM ends a command like Ctrl-C does: cleanly, keeping the last epoch."""
+    """SIGTERM (and, while training, Ctrl-C) end a command cleanly, keeping the last epoch;
+    if the clean-up hangs, the process still exits within 30 s."""
+    exit_within(30.0, EXIT_INTERRUPTED)
     raise KeyboardInterrupt
 
 
@@ -198,6 +215,7 @@ def train(args: Sequence[str]) -> int:
         print(f"control room: {room.url}", flush=True)
 
     signal.signal(signal.SIGTERM, raise_keyboard_interrupt)
+    signal.signal(signal.SIGINT, raise_keyboard_interrupt)
     try:
         result = trainer.run()
     except KeyboardInterrupt:

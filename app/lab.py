@@ -78,6 +78,7 @@ class WhatIfLab:
         self.recorded: LabRun | None = None
         self.whatif: LabRun | None = None
         self._work_lock = threading.Lock()
+        self._show_last = False
         self._worker: threading.Thread | None = None
         gui.add_markdown(
             "Pick a kept epoch and re-run its policy iterations from theta_old under another rule. "
@@ -156,6 +157,7 @@ class WhatIfLab:
         self.whatif = None
         self.form.show(kept.settings)
         self.algo_input.value = kept.algo
+        self._show_last = True
         self.message.content = (
             f"**epoch {epoch}** of {kept.env}: {kept.samples} samples, {kept.algo}; "
             f"record reproduced in {time.perf_counter() - started:.2f} s. Change the rule and re-run."
@@ -181,6 +183,7 @@ class WhatIfLab:
         started = time.perf_counter()
         snapshots = rerun_epoch(self.kept, algo=algo, **dataclasses.asdict(settings))
         self.whatif = LabRun(algo, settings, snapshots)
+        self._show_last = True
         self.message.content = f"**re-ran** {len(snapshots) - 1} iterations in {time.perf_counter() - started:.2f} s"
         self.show()
         return True
@@ -194,6 +197,9 @@ class WhatIfLab:
         longest = max(len(run.snapshots) for run in runs) - 1
         if self.iteration_input.max != max(longest, 1):
             self.iteration_input.max = max(longest, 1)
+        if self._show_last:  # a new run: show where it ended, the slider goes back from there
+            self._show_last = False
+            self.iteration_input.value = longest
         iteration = min(int(self.iteration_input.value), longest)
         advantages = self.kept.state["advantages"].numpy()
         for run, plane in ((self.recorded, self.recorded_plane), (self.whatif, self.whatif_plane)):

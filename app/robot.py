@@ -20,6 +20,7 @@ import io
 import multiprocessing as mp
 import os
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -77,6 +78,7 @@ def _make_render_env(env_id: str, width: int, height: int, max_episode_steps: in
 def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, hidden_sizes: tuple[int, ...],
                    obs_dim: int, act_dim: int, frames: int, width: int, height: int, max_episode_steps: int) -> None:  # fmt: skip
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless OpenGL for MuJoCo; osmesa fails here
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the trainer's to handle; it stops us
     with contextlib.suppress(OSError):
         os.nice(19)  # only idle CPU: the trainer always comes first
     import torch
@@ -166,6 +168,10 @@ class RobotRenderer(BaseObserver):
     def on_run_start(self, info: RunInfo) -> None:
         context = mp.get_context("spawn")
         self._requests, self._frames = context.Queue(maxsize=1), context.Queue(maxsize=4 * self.frames)
+        # At exit, never wait to flush a queue the render process may no longer read (a killed
+        # renderer would otherwise keep the trainer from exiting).
+        self._requests.cancel_join_thread()
+        self._frames.cancel_join_thread()
         hidden = tuple(info.config["hidden_sizes"])
         self._process = context.Process(
             target=_render_worker,

@@ -10,18 +10,14 @@ value shows its reason in the page and changes nothing. All browsers share one s
 
 from __future__ import annotations
 
-import contextlib
-import io
 import threading
 from pathlib import Path
 
-import viser
-
 from app.forms import SettingsForm, parse_number
 from app.lab import WhatIfLab
+from app.pages import page_url, start_server, stop_server
 from app.plane_plot import PlaneLines, add_plane, show_plane
 from app.robot_scene import RobotScene
-from app.viewer import next_free_port
 from ppg_core.control import Control, ControlError
 from ppg_core.objectives import clip_rule_of
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo
@@ -45,10 +41,8 @@ class ControlRoom(BaseObserver):
     ) -> None:
         self.control = control
         self.host = host
-        self.port = next_free_port(host, port)
         self.refresh_secs = 1.0 / refresh_hz
-        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; ours prints the URL
-            self.server = viser.ViserServer(host=host, port=self.port, label="ppg-viz control room", verbose=False)
+        self.server, self.port = start_server(host, port, "ppg-viz control room")
         self._latest: IterationRecord | None = None
         self._shown_update = -1
         self._lock = threading.Lock()
@@ -62,7 +56,7 @@ class ControlRoom(BaseObserver):
 
     @property
     def url(self) -> str:
-        return f"http://{'127.0.0.1' if self.host in ('0.0.0.0', 'localhost') else self.host}:{self.port}/"
+        return page_url(self.host, self.port)
 
     # ---- the page --------------------------------------------------------------------------
 
@@ -191,8 +185,7 @@ class ControlRoom(BaseObserver):
         self._thread.join(timeout=5)
         if self.lab is not None:
             self.lab.close()
-        with contextlib.redirect_stdout(io.StringIO()):
-            self.server.stop()
+        stop_server(self.server)
 
     def on_run_end(self) -> None:
         self._show_status()

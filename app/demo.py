@@ -9,18 +9,15 @@ one drawing thread always draws the newest request, so a fast drag never queues 
 
 from __future__ import annotations
 
-import contextlib
-import io
 import threading
 
 import numpy as np
-import viser
 import viser.uplot as uplot
 
 from app.lessons import LESSONS, DemoBatch, Lesson, PlaneView, lesson_by_key
+from app.pages import page_url, start_server, stop_server
 from app.palette import KL_COLOURS, OBJECTIVE_COLOURS
 from app.plane_plot import PlaneLines, add_plane, css, curve_columns, show_plane
-from app.viewer import next_free_port
 from ppg_core.config import ConfigError
 
 DEFAULT_PORT = 8090
@@ -66,10 +63,8 @@ class DemoRoom:
     ) -> None:
         self.demo = demo
         self.host = host
-        self.port = next_free_port(host, port)
         self.index = 0 if lesson is None else LESSONS.index(lesson_by_key(lesson))
-        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; ppg-viz prints the URL
-            self.server = viser.ViserServer(host=host, port=self.port, label="ppg-viz lessons", verbose=False)
+        self.server, self.port = start_server(host, port, "ppg-viz lessons")
         self.view: PlaneView | None = None
         self.views_drawn = 0
         self._wanted = threading.Event()
@@ -82,7 +77,7 @@ class DemoRoom:
 
     @property
     def url(self) -> str:
-        return f"http://{'127.0.0.1' if self.host in ('0.0.0.0', 'localhost') else self.host}:{self.port}/"
+        return page_url(self.host, self.port)
 
     @property
     def lesson(self) -> Lesson:
@@ -258,5 +253,4 @@ class DemoRoom:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=10)
-        with contextlib.redirect_stdout(io.StringIO()):
-            self.server.stop()
+        stop_server(self.server)

@@ -8,20 +8,17 @@ in the live control room, on the folder's kept batches.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import threading
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import viser
 
 from app.lab import WhatIfLab
+from app.pages import page_url, start_server, stop_server
 from app.palette import KL_COLOURS, OBJECTIVE_COLOURS
 from app.plane_plot import PlaneLines, add_curves, add_plane, css, show_plane
-from app.viewer import next_free_port
 from ppg_core.config import ConfigError
 from ppg_core.objectives import clip_rule_of
 
@@ -49,9 +46,7 @@ class RunBrowser:
         self.config = saved.get("config", saved)
         self.run_dir = run_dir
         self.host = host
-        self.port = next_free_port(host, port)
-        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; ppg-viz prints the URL
-            self.server = viser.ViserServer(host=host, port=self.port, label="ppg-viz run", verbose=False)
+        self.server, self.port = start_server(host, port, "ppg-viz run")
         progress_path = run_dir / "progress.csv"
         self.progress = pd.read_csv(progress_path) if progress_path.is_file() else pd.DataFrame()
         self.snapshots: pd.DataFrame | None = None
@@ -61,7 +56,7 @@ class RunBrowser:
 
     @property
     def url(self) -> str:
-        return f"http://{'127.0.0.1' if self.host in ('0.0.0.0', 'localhost') else self.host}:{self.port}/"
+        return page_url(self.host, self.port)
 
     def _build(self) -> None:
         gui = self.server.gui
@@ -148,5 +143,4 @@ class RunBrowser:
 
     def stop(self) -> None:
         self.lab.close()
-        with contextlib.redirect_stdout(io.StringIO()):
-            self.server.stop()
+        stop_server(self.server)

@@ -24,11 +24,13 @@ def both_views(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("agree") / "run"
     recorder = RerunRecorder(run_dir / "run.rrd", budget=PlaneBudget(first_epochs=2, every_epochs=1))
     seen = Recorder()
-    room = ControlRoom(Control(), port=18950, refresh_hz=1000.0)  # its own thread draws; the test draws too
+    room = ControlRoom(Control(), port=18950)
     config = TrainConfig(env="InvertedPendulumBulletEnv-v0", epochs=2, steps_per_epoch=400, num_envs=2,
                          max_iterations=10, value_iterations=2, upper=0.05, lower=-0.05)  # fmt: skip
     try:
         Trainer(config, run_dir=run_dir, observers=[seen, room, recorder]).run()
+        room._stop.set()  # from here on only the test draws: the live refresh would show the newest snapshot
+        room._thread.join(timeout=5)
         yield run_dir, seen, room
     finally:
         room.stop()

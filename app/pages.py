@@ -1,0 +1,31 @@
+"""What every viser page of ppg-viz shares: a server on a free port, quiet, and its URL."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+
+import viser
+
+from app.viewer import next_free_port
+
+
+def start_server(host: str, port: int, label: str) -> tuple[viser.ViserServer, int]:
+    """A viser server on ``port`` or the next free one above it; returns it and its port.
+
+    viser prints a banner on start and a line on stop; ppg-viz prints the URL itself.
+    """
+    port = next_free_port(host, port)
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+    return server, port
+
+
+def stop_server(server: viser.ViserServer) -> None:
+    with contextlib.redirect_stdout(io.StringIO()):
+        server.stop()
+
+
+def page_url(host: str, port: int) -> str:
+    """The address to open: a wildcard bind is reached on loopback."""
+    return f"http://{'127.0.0.1' if host in ('0.0.0.0', 'localhost') else host}:{port}/"

@@ -29,7 +29,10 @@ def lab_run(tmp_path_factory):
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host="127.0.0.1", port=next_free_port("127.0.0.1", 18600), verbose=False)
     try:
-        yield run_dir, recorder, WhatIfLab(server.gui, run_dir)
+        lab = WhatIfLab(server.gui, run_dir)
+        lab.close()  # the lab loads the first kept epoch by itself: let that finish before the tests load others
+        assert lab.kept is not None and lab.kept.epoch == 0
+        yield run_dir, recorder, lab
     finally:
         with contextlib.redirect_stdout(io.StringIO()):
             server.stop()

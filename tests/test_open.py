@@ -42,7 +42,8 @@ def test_browses_epochs_from_progress_and_the_recording(finished_run: Path) -> N
         browser.epoch_input.value = 2
         browser.show_epoch()
         assert "keeps the full cloud of epochs 0, 1" in browser.epoch_text.content
-        assert browser.lab.load(2) and "record reproduced" in browser.lab.message.content
+        browser.lab.close()  # its own first load (epoch 0) is done: the next one is ours
+        assert browser.lab.load(2) and browser.lab.kept.epoch == 2 and "**epoch 2**" in browser.lab.message.content
     finally:
         browser.stop()
     assert wait_for_port_free("127.0.0.1", browser.port)

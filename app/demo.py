@@ -18,6 +18,7 @@ from app.lessons import LESSONS, DemoBatch, Lesson, PlaneView, lesson_by_key
 from app.pages import page_url, start_server, stop_server
 from app.palette import KL_COLOURS, OBJECTIVE_COLOURS
 from app.plane_plot import PlaneLines, add_plane, css, curve_columns, show_plane
+from app.plane_scene import PlaneScene
 from ppg_core.config import ConfigError
 
 DEFAULT_PORT = 8090
@@ -71,6 +72,7 @@ class DemoRoom:
         self._drawn = threading.Condition()
         self._stop = threading.Event()
         self._build()
+        self.plane_scene = PlaneScene(self.server)
         self._thread = threading.Thread(target=self._draw_loop, daemon=True, name="lesson-drawing")
         self._thread.start()
         self.request(reset_iteration=True)
@@ -201,6 +203,7 @@ class DemoRoom:
             f"{counts.ppg_clip_upper} / {counts.ppg_clip_lower} | {counts.ppo_clip_upper} / {counts.ppo_clip_lower} |"
         )
         show_plane(self.plane, view.advantages, view.log_ratio, view_lines(view), view.disagree)
+        self.plane_scene.show(view.advantages, view.log_ratio, view_lines(view), view.disagree)
         small = {name: curve for name, curve in view.curves.items() if name in _SMALL_CURVES}
         large = {name: curve for name, curve in view.curves.items() if name not in _SMALL_CURVES}
         target = view.marks.get("target_kl")

@@ -229,6 +229,7 @@ def test_lesson_page_starts_in_seconds_and_teaches(tmp_path: Path) -> None:
             page.wait_for_timeout(2000)
             image = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
             assert class_coloured_pixels(image) >= 200, "the lesson's plane is not drawn"
+            assert class_coloured_pixels(image[:, :1000]) >= 2000, "the large plane in the 3D canvas is not drawn"
             page.screenshot(path=str(ARTIFACTS / "lesson.png"))
             page.get_by_role("button", name="next").click()
             expect(page.get_by_text("2 of 6: Iteration 0").first).to_be_visible(timeout=30_000)

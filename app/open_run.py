@@ -19,6 +19,7 @@ from app.lab import WhatIfLab
 from app.pages import page_url, start_server, stop_server
 from app.palette import KL_COLOURS, OBJECTIVE_COLOURS
 from app.plane_plot import PlaneLines, add_curves, add_plane, css, show_plane
+from app.plane_scene import PlaneScene
 from ppg_core.config import ConfigError
 from ppg_core.objectives import clip_rule_of
 
@@ -51,6 +52,7 @@ class RunBrowser:
         self.progress = pd.read_csv(progress_path) if progress_path.is_file() else pd.DataFrame()
         self.snapshots: pd.DataFrame | None = None
         self.loaded = threading.Event()
+        self.plane_scene = PlaneScene(self.server)  # the selected snapshot, large in the canvas
         self._build()
         threading.Thread(target=self._read_recording, daemon=True, name="read-rrd").start()
 
@@ -138,6 +140,7 @@ class RunBrowser:
                     self.iteration_input.max = max(len(rows) - 1, 1)
                 row = rows.iloc[min(int(self.iteration_input.value), len(rows) - 1)]
                 show_plane(self.plane, row["advantage"], row["log_ratio"], self._lines())
+                self.plane_scene.show(row["advantage"], row["log_ratio"], self._lines(), None)
                 lines.append(f"iteration {int(row['iteration'])} of {int(rows['iteration'].max())}")
         self.epoch_text.content = "\n\n".join(lines)
 

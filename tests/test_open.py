@@ -36,6 +36,7 @@ def test_browses_epochs_from_progress_and_the_recording(finished_run: Path) -> N
         browser.iteration_input.value = 3
         browser.show_epoch()
         assert "**epoch 1**" in browser.epoch_text.content and "iteration 3 of" in browser.epoch_text.content
+        assert browser.plane_scene.points_shown >= 1, "the canvas shows the selected snapshot too"
         row = browser.snapshots[(browser.snapshots["epoch"] == 1) & (browser.snapshots["iteration"] == 3)].iloc[0]
         shown = browser.plane.data
         assert int(sum(np.isfinite(column).sum() for column in shown[1:8])) == len(row["advantage"]) == 400

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, NoReturn
 
 import tyro
 
+from ppg_core.allocator import keep_freed_memory
 from ppg_core.config import ConfigError, TrainConfig
 from ppg_core.envs import EnvError, check_env_id
 from ppg_core.run_files import RunFiles, default_run_dir
@@ -417,6 +418,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     name, rest = args[0], args[1:]
     if name not in COMMANDS:
         fail(f"unknown command {name!r}: use one of {', '.join(COMMANDS)}")
+    keep_freed_memory()  # fewer page faults in every policy iteration (ppg_core/allocator.py)
     return COMMANDS[name](rest)
 
 

@@ -16,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from ppg_core.allocator import keep_freed_memory
 from ppg_core.config import TrainConfig
 from ppg_core.envs import make_env, quiet_native_output
 from ppg_core.trainer import Trainer
@@ -56,6 +57,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=4)
     parser.add_argument("--raw-steps", type=int, default=6000)
     args = parser.parse_args()
+    keep_freed_memory()  # as the ppg-viz command runs
 
     raws = [raw_steps_per_second(args.env, args.raw_steps)]
     single = training_steps_per_second(TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, num_envs=1))

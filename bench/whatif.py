@@ -5,6 +5,8 @@
 Records one epoch of a real run (kept batch), then times, side by side: re-running its 80
 iterations with every snapshot's statistics (what the lab shows), and a bare loop of the
 same 80 forward/backward/Adam steps without diagnostics. Prints both and their ratio.
+Both run with the allocator tuned as the ``ppg-viz`` command tunes it
+(:mod:`ppg_core.allocator`); ``--glibc-defaults`` leaves it alone, to see that effect.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from ppg_core.allocator import keep_freed_memory
 from ppg_core.config import TrainConfig
 from ppg_core.networks import GaussianPolicy, adam
 from ppg_core.objectives import surrogate
@@ -44,8 +47,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default="AntBulletEnv-v0")
     parser.add_argument("--iterations", type=int, default=80)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument(
+        "--glibc-defaults", action="store_true", help="leave glibc's allocator as it is (ppg-viz tunes it)"
+    )
     args = parser.parse_args()
+    tuned = not args.glibc_defaults and keep_freed_memory()
     with tempfile.TemporaryDirectory() as folder:
         run_dir = Path(folder) / "run"
         Trainer(TrainConfig(env=args.env, epochs=1), run_dir=run_dir).run()
@@ -58,7 +65,8 @@ def main() -> None:
         bare.append(bare_loop(kept, args.iterations))
     assert len(snapshots) == args.iterations + 1
     print(
-        f"{args.env}: {kept.samples} samples, {args.iterations} iterations, torch threads {torch.get_num_threads()}, best of {args.repeats}"
+        f"{args.env}: {kept.samples} samples, {args.iterations} iterations, torch threads {torch.get_num_threads()}, "
+        f"allocator {'tuned as ppg-viz runs' if tuned else 'glibc defaults'}, best of {args.repeats}"
     )
     print(f"what-if re-run, every snapshot's diagnostics : {min(lab):.3f} s  (median {statistics.median(lab):.3f})")
     print(f"bare forward/backward/Adam loop             : {min(bare):.3f} s  (median {statistics.median(bare):.3f})")

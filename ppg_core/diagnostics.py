@@ -1,25 +1,24 @@
 """The per-snapshot diagnostics of the advantage-policy plane (algorithms.md, "Diagnostics").
 
 Computed from tensors the policy iteration already has (one forward pass serves both the
-loss and its snapshot), with a single host sync per snapshot.
+loss and its snapshot). The arithmetic runs in numpy on zero-copy views of the CPU
+tensors: a snapshot is a few dozen reductions of ``[N]`` vectors, where each torch call
+costs its dispatch (about ten microseconds) and numpy's a fraction of that; the lab computes
+81 snapshots per re-run. The torch functions of :mod:`ppg_core.objectives` are the
+reference the tests compare these with.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ppg_core.objectives import (
-    PlaneCounts,
-    gaussian_entropy,
-    gaussian_kl,
-    kl_k1,
-    kl_k3,
-    mean_log_ratio,
-    plane_counts,
-)
+from ppg_core.objectives import PlaneCounts, gaussian_kl, kl_k3, plane_counts
+
+_HALF_LOG_2PI_E = 0.5 * (1.0 + math.log(2.0 * math.pi))
 
 
 @dataclass(frozen=True)
@@ -68,41 +67,46 @@ def plane_statistics(
         mean, mean_old: ``[N, act_dim]``; log_std, log_std_old: ``[act_dim]``.
         upper, lower, clip_ratio: the bounds in force, for the clip counts of both rules.
     """
-    with torch.no_grad():
-        count = adv.shape[0]
-        right = adv >= 0
-        mean_gap = (mean - mean_old).square().mean(dim=0) if log_std.dim() == 1 else None
-        scalars = torch.stack(
-            [
-                (terms * right).sum() / count,
-                (terms * ~right).sum() / count,
-                kl_k1(log_ratio),
-                mean_log_ratio(log_ratio),
-                kl_k3(log_ratio),
-            ]
-        )
-        # One host sync for the snapshot: the scalars and the [act_dim] vectors the KL needs.
-        objective_pos, objective_neg, k1, mean_d, k3 = scalars.tolist()
-        if mean_gap is not None:
-            exact, exact_reverse = _kl_both_ways(
-                mean_gap.cpu().numpy(), log_std.cpu().numpy(), log_std_old.cpu().numpy()
-            )
-        else:  # a state-dependent std: the general form, per state
+    adv_, d = _host(adv), _host(log_ratio)
+    count = adv_.shape[0]
+    right = adv_ >= 0
+    # Fig. 1's split of L: the terms of the A >= 0 samples (a dot product with the mask) and
+    # the rest, summed in float64.
+    terms64 = _host(terms).astype(np.float64)
+    objective = float(terms64.sum()) / count
+    objective_pos = float(terms64 @ right) / count
+    objective_neg = objective - objective_pos
+    k1 = -float(d.sum(dtype=np.float64)) / count  # kl_k1: mean(-d)
+    k3 = kl_k3(log_ratio.detach()).item()  # expm1 keeps its precision at tiny d
+    log_std_ = _host(log_std)
+    if log_std_.ndim == 1:
+        gap = _host(mean) - _host(mean_old)
+        # Mean over states of (mu - mu_old)^2, per action dimension: a ones-vector product
+        # is several times faster than numpy's column reduction.
+        mean_gap = np.ones(count, dtype=gap.dtype) @ np.square(gap, out=gap) / count
+        exact, exact_reverse = _kl_both_ways(mean_gap, log_std_, _host(log_std_old))
+    else:  # a state-dependent std: the general form, per state
+        with torch.no_grad():
             exact = gaussian_kl(mean, log_std, mean_old, log_std_old).item()
             exact_reverse = gaussian_kl(mean_old, log_std_old, mean, log_std).item()
-        entropy = gaussian_entropy(log_std).item()
     return PlaneStatistics(
-        counts=plane_counts(adv, log_ratio, upper=upper, lower=lower, clip_ratio=clip_ratio),
+        counts=plane_counts(adv_, d, upper=upper, lower=lower, clip_ratio=clip_ratio),
         objective_pos=objective_pos,
         objective_neg=objective_neg,
-        objective=objective_pos + objective_neg,
+        objective=objective,
         kl_k1=k1,
-        mean_d=mean_d,
+        mean_d=-k1,
         kl_k3=k3,
         kl_exact=exact,
         kl_exact_reverse=exact_reverse,
-        entropy=entropy,
+        # gaussian_entropy: per action dimension, averaged over dimensions (and samples).
+        entropy=_HALF_LOG_2PI_E + float(np.add.reduce(log_std_, axis=None, dtype=np.float64)) / log_std_.size,
     )
+
+
+def _host(values: torch.Tensor) -> np.ndarray:
+    """A numpy view of a CPU tensor (no copy), detached from autograd."""
+    return values.detach().cpu().numpy()
 
 
 def _kl_both_ways(mean_gap: np.ndarray, log_std: np.ndarray, log_std_old: np.ndarray) -> tuple[float, float]:
@@ -113,8 +117,10 @@ def _kl_both_ways(mean_gap: np.ndarray, log_std: np.ndarray, log_std_old: np.nda
     cost one ``[N, act_dim]`` pass; it is the sum of :func:`ppg_core.objectives.gaussian_kl`,
     reordered, done in float64 on ``act_dim`` numbers.
     """
-    mean_gap, log_std, log_std_old = (np.asarray(value, dtype=np.float64) for value in (mean_gap, log_std, log_std_old))
-    log_gap = log_std - log_std_old
-    forward = 0.5 * (np.exp(2.0 * log_gap) + mean_gap * np.exp(-2.0 * log_std_old) - 1.0) - log_gap
-    reverse = 0.5 * (np.exp(-2.0 * log_gap) + mean_gap * np.exp(-2.0 * log_std) - 1.0) + log_gap
-    return float(forward.sum()), float(reverse.sum())
+    forward = reverse = 0.0
+    # act_dim numbers: plain Python floats (float64) beat numpy's per-call cost here.
+    for gap, sigma_log, sigma_log_old in zip(mean_gap.tolist(), log_std.tolist(), log_std_old.tolist(), strict=True):
+        log_gap = sigma_log - sigma_log_old
+        forward += 0.5 * (math.exp(2.0 * log_gap) + gap * math.exp(-2.0 * sigma_log_old) - 1.0) - log_gap
+        reverse += 0.5 * (math.exp(-2.0 * log_gap) + gap * math.exp(-2.0 * sigma_log) - 1.0) + log_gap
+    return forward, reverse

@@ -45,7 +45,12 @@ def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.
         ``[N]`` ``log pi(a|s)``.
     """
     z = (actions - mean) * torch.exp(-log_std)
-    return (-0.5 * z.square() - log_std - _HALF_LOG_2PI).sum(dim=-1)
+    act_dim = actions.shape[-1]
+    # sum_j -z_j^2 / 2 - log sigma_j - log(2 pi) / 2, with the z^2 sum as a product with a ones
+    # vector: torch's reduction over a short last dimension costs several times a BLAS
+    # matrix-vector product, and the policy iterations compute this 81 times an epoch.
+    squares = z.square() @ torch.ones(act_dim, dtype=z.dtype)
+    return -0.5 * squares - (log_std.sum(dim=-1) + act_dim * _HALF_LOG_2PI)
 
 
 def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
@@ -290,24 +295,25 @@ def plane_counts(
 
     Counted in numpy on the host (one copy of two ``[N]`` vectors): the counting runs every
     snapshot, 80 times an epoch, and numpy's small-array operations cost a third of torch's.
-    Quadrants come from one bincount of (side, sign of d).
 
     Args:
         adv, log_ratio: ``[N]`` tensors or arrays.
     """
     adv, log_ratio = _host(adv), _host(log_ratio)
     right = adv >= 0
-    # 0..5 = (left, right) x (d < 0, d == 0, d > 0)
-    cells = np.bincount((np.sign(log_ratio) + 1).astype(np.intp) + 3 * right, minlength=6)
+    up, down = log_ratio > 0, log_ratio < 0
+    # Quadrants from four counts: Q2 = (d > 0) - Q1, Q3 = (d < 0) - Q4, the rest on the axis.
+    ups, downs = np.count_nonzero(up), np.count_nonzero(down)
+    q1, q4 = np.count_nonzero(up & right), np.count_nonzero(down & right)
     ppo_upper, ppo_lower = ppo_clip_lines(clip_ratio)
     right_d = np.where(right, log_ratio, -np.inf)  # d of A >= 0 samples, -inf elsewhere
     left_d = np.where(right, np.inf, log_ratio)  # d of A < 0 samples, +inf elsewhere
     return PlaneCounts(
-        q1=int(cells[5]),  # A >= 0, d > 0
-        q2=int(cells[2]),  # A < 0, d > 0
-        q3=int(cells[0]),  # A < 0, d < 0
-        q4=int(cells[3]),  # A >= 0, d < 0
-        axis=int(cells[1] + cells[4]),  # d == 0
+        q1=int(q1),  # A >= 0, d > 0
+        q2=int(ups - q1),  # A < 0, d > 0
+        q3=int(downs - q4),  # A < 0, d < 0
+        q4=int(q4),  # A >= 0, d < 0
+        axis=int(adv.shape[0] - ups - downs),  # d == 0 (or NaN, which the loop refuses first)
         ppg_clip_upper=int(np.count_nonzero(right_d > upper)),
         ppg_clip_lower=int(np.count_nonzero(left_d < lower)),
         ppo_clip_upper=int(np.count_nonzero(right_d > ppo_upper)),

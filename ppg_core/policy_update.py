@@ -31,10 +31,11 @@ class PolicyBatch:
     """``[N]`` A-hat."""
     logp_old: torch.Tensor
     """``[N]`` log pi_old(a|s)."""
-    mean_old: torch.Tensor
-    """``[N, act_dim]``"""
-    log_std_old: torch.Tensor
-    """``[act_dim]``"""
+    mean_old: torch.Tensor | None = None
+    """``[N, act_dim]`` the means under theta_old; None: the policy is still at theta_old, so
+    the first iteration's forward pass gives them (one forward pass fewer)."""
+    log_std_old: torch.Tensor | None = None
+    """``[act_dim]``; None as for ``mean_old``."""
 
 
 @dataclass(frozen=True)
@@ -87,8 +88,11 @@ def policy_iterations(
     iterations = settings.max_iterations
     uses_early_stop = algo != "vpg" and settings.target_kl is not None
     first: PlaneStatistics | None = None
+    mean_old, log_std_old = batch.mean_old, batch.log_std_old
     for iteration in range(iterations + 1):
         mean, log_std = policy(batch.observations)
+        if mean_old is None or log_std_old is None:  # iteration 0 at theta_old: these are pi_old's
+            mean_old, log_std_old = mean.detach(), log_std.detach().clone()
         logp = gaussian_log_prob(batch.actions, mean, log_std)
         terms = surrogate_terms(
             algo,
@@ -109,8 +113,8 @@ def policy_iterations(
             terms=terms.detach(),
             mean=mean.detach(),
             log_std=log_std.detach(),
-            mean_old=batch.mean_old,
-            log_std_old=batch.log_std_old,
+            mean_old=mean_old,
+            log_std_old=log_std_old,
             upper=settings.upper,
             lower=settings.lower,
             clip_ratio=settings.clip_ratio,

@@ -67,15 +67,12 @@ def rerun_epoch(kept: KeptEpoch, *, algo: Algorithm | None = None, **changes: An
     optimizer.load_state_dict(copy.deepcopy(state["policy_optimizer"]))
     for group in optimizer.param_groups:
         group["lr"] = settings.pi_lr
-    with torch.no_grad():
-        mean_old, log_std_old = policy(state["observations"])
+    # The policy is at theta_old, so the first iteration's forward pass gives pi_old's means.
     batch = PolicyBatch(
         observations=state["observations"],
         actions=state["actions"],
         advantages=state["advantages"],
         logp_old=state["logp_old"],
-        mean_old=mean_old,
-        log_std_old=log_std_old.detach().clone(),
     )
     snapshots: list[Snapshot] = []
     policy_iterations(policy, optimizer, batch, algo=algo or kept.algo, settings=settings, on_snapshot=snapshots.append)

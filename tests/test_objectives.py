@@ -149,6 +149,37 @@ def test_the_snapshots_two_way_kl_is_the_same_sum_as_gaussian_kl() -> None:
     assert forward != pytest.approx(reverse, rel=1e-3), "KL is not symmetric: the test can tell them apart"
 
 
+def test_a_snapshot_s_statistics_equal_the_reference_functions() -> None:
+    """plane_statistics works in numpy; the torch functions of objectives are the reference."""
+    from ppg_core.diagnostics import plane_statistics
+    from ppg_core.objectives import surrogate_terms
+
+    policy, observations, actions, logp_old, adv = make_batch(seed=6, count=2000, act_dim=4)
+    with torch.no_grad():
+        mean_old, log_std_old = policy(observations)
+        log_std_old = log_std_old.clone()  # the policy returns its parameter itself
+        for parameter in policy.parameters():  # a policy some way from theta_old
+            parameter.add_(0.05 * torch.randn_like(parameter))
+        mean, log_std = policy(observations)
+        logp = gaussian_log_prob(actions, mean, log_std)
+    terms = surrogate_terms("ppg", logp, logp_old, adv)
+    d = logp - logp_old
+    stats = plane_statistics(adv=adv, log_ratio=d, terms=terms, mean=mean, log_std=log_std, mean_old=mean_old,
+                             log_std_old=log_std_old, upper=0.2, lower=-0.2, clip_ratio=0.2)  # fmt: skip
+    right = adv >= 0
+    assert stats.objective == pytest.approx(surrogate("ppg", logp, logp_old, adv).item(), rel=1e-5)
+    assert stats.objective_pos == pytest.approx((terms * right).sum().item() / 2000, rel=1e-5)
+    assert stats.objective_neg == pytest.approx((terms * ~right).sum().item() / 2000, rel=1e-5)
+    assert stats.kl_k1 == pytest.approx(kl_k1(d).item(), rel=1e-5) and stats.mean_d == -stats.kl_k1
+    assert stats.kl_k3 == pytest.approx(kl_k3(d).item(), rel=1e-5)
+    assert stats.kl_exact == pytest.approx(gaussian_kl(mean, log_std, mean_old, log_std_old).item(), rel=1e-5)
+    assert stats.kl_exact_reverse == pytest.approx(gaussian_kl(mean_old, log_std_old, mean, log_std).item(), rel=1e-5)
+    assert stats.entropy == pytest.approx(gaussian_entropy(log_std).item(), rel=1e-6)
+    assert stats.counts == plane_counts(adv, d, upper=0.2, lower=-0.2, clip_ratio=0.2)
+    assert stats.kl_exact > 1e-4 and stats.counts.ppg_clip_upper > 0 and stats.counts.ppg_clip_lower > 0
+    assert stats.kl_exact != pytest.approx(stats.kl_exact_reverse, rel=1e-3), "the std moved too"
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(-3, 3), min_size=1, max_size=64))
 def test_kl_estimators(values: list[float]) -> None:

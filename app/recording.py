@@ -32,7 +32,7 @@ from app.palette import (
 from ppg_core.objectives import PointClass, classify_points, clip_rule_of, clip_thresholds
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo, Settings
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 APPLICATION_ID = "ppg_viz"
 
 Y_MAGNIFICATION = 10.0
@@ -428,12 +428,16 @@ class RerunRecorder(BaseObserver):
             lengths.append(d.shape[0])
         times = time_columns(records)
         points = rr.Points2D.columns(
-            positions=np.concatenate(positions),
-            class_ids=np.concatenate(class_ids),
-            radii=np.full(sum(lengths), -1.6, np.float32),
+            positions=np.concatenate(positions), class_ids=np.concatenate(class_ids)
         ).partition(lengths)
-        ratio = rr.AnyValues.columns(ratio=np.concatenate(ratios).astype(np.float32)).partition(lengths)  # type: ignore[attr-defined]
-        recording.send_columns("plane/points", indexes=times, columns=[*points, *ratio])
+        # One radius per snapshot: rerun repeats the last radius over all the points.
+        radii = rr.Points2D.columns(radii=np.full(len(lengths), -1.6, np.float32))
+        # d and r by name, so that selecting a point in the viewer lists them beside A.
+        facts = rr.AnyValues.columns(  # type: ignore[attr-defined]
+            log_ratio=np.concatenate([position[:, 1] for position in positions]).astype(np.float32),
+            ratio=np.concatenate(ratios).astype(np.float32),
+        ).partition(lengths)
+        recording.send_columns("plane/points", indexes=times, columns=[*points, *radii, *facts])
         if batch.epoch != self._episode_columns_epoch:
             # Per-point facts of the roll-out, once per kept epoch (the same for all its snapshots).
             self._episode_columns_epoch = batch.epoch

@@ -132,6 +132,8 @@ def read_run(path: Path) -> RunLog:
                 else [None] * batch.num_rows
             )
             ratios = batch.column("ratio").to_pylist() if "ratio" in names else [None] * batch.num_rows
+            # d by name (schema 1 files have it only as the positions' y)
+            named_d = batch.column("log_ratio").to_pylist() if "log_ratio" in names else [None] * batch.num_rows
             for row in range(batch.num_rows):
                 xy = np.asarray(positions[row], dtype=np.float32).reshape(-1, 2)
                 point_rows.append(
@@ -141,6 +143,7 @@ def read_run(path: Path) -> RunLog:
                         "log_ratio": xy[:, 1],
                         "class_id": np.asarray(class_ids[row] or [], dtype=np.uint16),
                         "ratio": np.asarray(ratios[row] or [], dtype=np.float32),
+                        "log_ratio_column": np.asarray(named_d[row] or [], dtype=np.float32),
                     }
                 )
         elif "Scalars:scalars" in names:

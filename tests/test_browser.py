@@ -79,8 +79,11 @@ def class_coloured_pixels(image: np.ndarray) -> int:
     return total
 
 
-def screenshot_of_viewer(url: str, name: str, *, wait_secs: float = 45.0, min_class_pixels: int = 200) -> np.ndarray:
-    """Open the viewer, poll until the plane's points are drawn (or time runs out), keep a screenshot."""
+def screenshot_of_viewer(
+    url: str, name: str, *, wait_secs: float = 45.0, min_class_pixels: int = 200, then=None
+) -> np.ndarray:
+    """Open the viewer, poll until the plane's points are drawn (or time runs out), keep a
+    screenshot; ``then(page, image)`` acts on the loaded page before it closes."""
     from playwright.sync_api import sync_playwright
 
     ARTIFACTS.mkdir(exist_ok=True)
@@ -98,8 +101,65 @@ def screenshot_of_viewer(url: str, name: str, *, wait_secs: float = 45.0, min_cl
                 break
         time.sleep(2.0)
         page.screenshot(path=str(ARTIFACTS / f"{name}.png"))
+        if then is not None:
+            then(page, image)
         browser.close()
     return image
+
+
+def class_pixels(image: np.ndarray, class_id: int, tolerance: int = 12) -> np.ndarray:
+    """Mask of the pixels drawn in one class's colour."""
+    from app.palette import CLASS_COLOURS
+
+    colour = np.array(CLASS_COLOURS[class_id][:3], dtype=np.int16)
+    return np.abs(image.astype(np.int16) - colour).max(axis=-1) <= tolerance
+
+
+def a_dot_of(image: np.ndarray, class_id: int) -> tuple[int, int] | None:
+    """The centre (x, y) of a 2x2 patch of one class's colour inside the plane view, or None.
+
+    The dots are about 3 pixels wide and antialiased, hence the looser colour tolerance."""
+    mask = class_pixels(image, class_id, tolerance=30)
+    height, width = mask.shape
+    mask[:, int(0.33 * width) :] = False  # the plane view is the left third; the rest is other views
+    mask[: int(0.09 * height)] = mask[int(0.73 * height) :] = False  # tab bars and the time panel
+    full = np.lib.stride_tricks.sliding_window_view(mask, (2, 2)).all(axis=(-1, -2))
+    ys, xs = np.nonzero(full)
+    if xs.size == 0:
+        return None
+    middle = xs.size // 2
+    return int(xs[middle]) + 1, int(ys[middle]) + 1
+
+
+def select_points_and_read_the_panel(page, image: np.ndarray) -> None:
+    """Click one point of two classes in the plane; each time the selection panel must show
+    that point's class swatch (the colour of its class id), not the other's."""
+    from ppg_core.objectives import PointClass
+
+    panel = slice(int(0.74 * image.shape[1]), None)  # the selection panel, on the right
+    # Not Q3: its blue is close to the viewer's own selection highlight.
+    chosen = [(class_id, a_dot_of(image, class_id)) for class_id in (PointClass.Q4, PointClass.Q1, PointClass.Q2)]
+    chosen = [(class_id, dot) for class_id, dot in chosen if dot is not None][:2]
+    assert len(chosen) == 2, "fewer than two classes drawn with a whole dot"
+    for (class_id, (x, y)), (other, _) in zip(chosen, chosen[::-1], strict=True):
+        page.mouse.move(x - 4, y)
+        page.wait_for_timeout(300)
+        page.mouse.move(x, y)
+        page.wait_for_timeout(1000)
+        # One instant click: the software-rasterised viewer draws slow frames, and a press
+        # held across frames reads as the start of a drag, not a click.
+        page.mouse.click(x, y)
+        page.wait_for_timeout(2500)
+        shot = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
+        page.screenshot(path=str(ARTIFACTS / f"replay_selected_class_{class_id}.png"))
+        swatch, wrong = (
+            int(class_pixels(shot[:, panel], class_id).sum()),
+            int(class_pixels(shot[:, panel], other).sum()),
+        )
+        assert swatch >= 20 and wrong < 20, (
+            f"after clicking a class-{class_id} point at ({x}, {y}) the selection panel shows {swatch} pixels "
+            f"of its colour and {wrong} of class {other}'s"
+        )
 
 
 def robot_pixels(image: np.ndarray) -> int:
@@ -137,7 +197,7 @@ def test_replay_of_a_saved_file(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     process, url = start("replay", str(run / "run.rrd"), "--no-open", "--port", "29876", "--web-port", "29090")
     try:
-        image = screenshot_of_viewer(url, "replay")
+        image = screenshot_of_viewer(url, "replay", then=select_points_and_read_the_panel)
     finally:
         stop(process)
     assert_shows_the_plane(image)

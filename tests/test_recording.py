@@ -95,6 +95,7 @@ def test_snapshots_points_counts_and_classes(short_run) -> None:
         expected = classify_points(row["advantage"], row["log_ratio"], upper_line=upper, lower_line=lower)
         np.testing.assert_array_equal(row["class_id"], expected)
         np.testing.assert_allclose(row["ratio"], np.exp(row["log_ratio"]), rtol=1e-6)
+        np.testing.assert_array_equal(row["log_ratio_column"], row["log_ratio"])  # d by name, as the viewer lists it
     scalars = run.scalars
     counts = scalars[scalars["path"].str.startswith("counts/q") | (scalars["path"] == "counts/axis")]
     totals = counts.groupby("update")["value"].sum()

@@ -4,7 +4,7 @@
 
 Records one epoch of a real run (kept batch), then times, side by side: re-running its 80
 iterations with every snapshot's statistics (what the lab shows), and a bare loop of the
-same 80 forward/backward/Adam steps without diagnostics. Prints both and their ratio.
+same 80 forward/backward/Adam steps (the same functions) without diagnostics. Prints both and their ratio.
 Both run with the allocator tuned as the ``ppg-viz`` command tunes it
 (:mod:`ppg_core.allocator`); ``--glibc-defaults`` leaves it alone, to see that effect.
 """
@@ -22,7 +22,8 @@ import torch
 from ppg_core.allocator import keep_freed_memory
 from ppg_core.config import TrainConfig
 from ppg_core.networks import GaussianPolicy, adam
-from ppg_core.objectives import surrogate
+from ppg_core.objectives import surrogate_terms
+from ppg_core.policy_update import ascent_step
 from ppg_core.trainer import Trainer
 from ppg_core.whatif import load_kept_epoch, rerun_epoch
 
@@ -34,12 +35,9 @@ def bare_loop(kept, iterations: int) -> float:
     optimizer = adam(policy.parameters(), lr=kept.settings.pi_lr)
     started = time.perf_counter()
     for _ in range(iterations):
-        objective = surrogate(
-            "ppg", policy.log_prob(state["observations"], state["actions"]), state["logp_old"], state["advantages"]
-        )
-        optimizer.zero_grad(set_to_none=True)
-        (-objective).backward()
-        optimizer.step()
+        forward = policy.log_prob_pass(state["observations"], state["actions"])
+        logp = forward.logp.detach().requires_grad_()
+        ascent_step(forward, logp, surrogate_terms("ppg", logp, state["logp_old"], state["advantages"]), optimizer)
     return time.perf_counter() - started
 
 

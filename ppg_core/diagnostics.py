@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ppg_core.objectives import PlaneCounts, gaussian_kl, kl_k3, plane_counts
+from ppg_core.objectives import PlaneCounts, gaussian_kl, kl_k3, ppo_clip_lines
 
 _HALF_LOG_2PI_E = 0.5 * (1.0 + math.log(2.0 * math.pi))
 
@@ -46,15 +46,54 @@ class PlaneStatistics:
     """Differential entropy per action dimension, averaged over samples and dimensions."""
 
 
+@dataclass(frozen=True)
+class EpochConstants:
+    """What every snapshot of one epoch shares: the advantages and pi_old.
+
+    Algorithm 1's policy iterations (lines 7-13) change theta only, so the split of the
+    samples into A >= 0 and A < 0, and theta_old's means and log std, are worked out once
+    per epoch instead of once per snapshot. Build it with :meth:`of`.
+    """
+
+    count: int
+    right_index: np.ndarray
+    """Indices of the A >= 0 samples (the right half plane)."""
+    left_index: np.ndarray
+    """Indices of the A < 0 samples."""
+    right_weight: np.ndarray
+    """``[N]`` float64, 1 where A >= 0: a dot product with it sums the right half."""
+    mean_old: np.ndarray
+    """``[N, act_dim]`` float32 means under theta_old."""
+    log_std_old: np.ndarray
+    """``[act_dim]`` (or ``[N, act_dim]``) log std under theta_old."""
+    mean_old_tensor: torch.Tensor
+    log_std_old_tensor: torch.Tensor
+
+    @classmethod
+    def of(cls, adv: torch.Tensor, mean_old: torch.Tensor, log_std_old: torch.Tensor) -> EpochConstants:
+        """From ``adv [N]``, ``mean_old [N, act_dim]`` and ``log_std_old [act_dim]`` (copied: the
+        caller's policy parameter moves on)."""
+        right = _host(adv) >= 0
+        log_std_old = log_std_old.detach().clone()
+        return cls(
+            count=int(right.shape[0]),
+            right_index=np.flatnonzero(right),
+            left_index=np.flatnonzero(~right),
+            right_weight=right.astype(np.float64),
+            mean_old=_host(mean_old),
+            log_std_old=_host(log_std_old),
+            mean_old_tensor=mean_old.detach(),
+            log_std_old_tensor=log_std_old,
+        )
+
+
 def plane_statistics(
+    constants: EpochConstants,
     *,
-    adv: torch.Tensor,
     log_ratio: torch.Tensor,
     terms: torch.Tensor,
     mean: torch.Tensor,
     log_std: torch.Tensor,
-    mean_old: torch.Tensor,
-    log_std_old: torch.Tensor,
     upper: float,
     lower: float,
     clip_ratio: float,
@@ -62,37 +101,37 @@ def plane_statistics(
     """Diagnostics of one snapshot.
 
     Args:
-        adv: ``[N]`` A-hat. log_ratio: ``[N]`` d. terms: ``[N]`` the objective's per-sample
-            terms (:func:`ppg_core.objectives.surrogate_terms`).
-        mean, mean_old: ``[N, act_dim]``; log_std, log_std_old: ``[act_dim]``.
+        constants: the epoch's advantages and pi_old (:meth:`EpochConstants.of`).
+        log_ratio: ``[N]`` d. terms: ``[N]`` the objective's per-sample terms
+            (:func:`ppg_core.objectives.surrogate_terms`).
+        mean: ``[N, act_dim]``; log_std: ``[act_dim]`` (or ``[N, act_dim]``), at theta.
         upper, lower, clip_ratio: the bounds in force, for the clip counts of both rules.
     """
-    adv_, d = _host(adv), _host(log_ratio)
-    count = adv_.shape[0]
-    right = adv_ >= 0
+    d = _host(log_ratio)
+    count = constants.count
     # Fig. 1's split of L: the terms of the A >= 0 samples (a dot product with the mask) and
     # the rest, summed in float64.
     terms64 = _host(terms).astype(np.float64)
     objective = float(terms64.sum()) / count
-    objective_pos = float(terms64 @ right) / count
-    objective_neg = objective - objective_pos
+    objective_pos = float(terms64 @ constants.right_weight) / count
     k1 = -float(d.sum(dtype=np.float64)) / count  # kl_k1: mean(-d)
     k3 = kl_k3(log_ratio.detach()).item()  # expm1 keeps its precision at tiny d
     log_std_ = _host(log_std)
     if log_std_.ndim == 1:
-        gap = _host(mean) - _host(mean_old)
+        gap = _host(mean) - constants.mean_old
         # Mean over states of (mu - mu_old)^2, per action dimension: a ones-vector product
         # is several times faster than numpy's column reduction.
         mean_gap = np.ones(count, dtype=gap.dtype) @ np.square(gap, out=gap) / count
-        exact, exact_reverse = _kl_both_ways(mean_gap, log_std_, _host(log_std_old))
+        exact, exact_reverse = _kl_both_ways(mean_gap, log_std_, constants.log_std_old)
     else:  # a state-dependent std: the general form, per state
         with torch.no_grad():
+            mean_old, log_std_old = constants.mean_old_tensor, constants.log_std_old_tensor
             exact = gaussian_kl(mean, log_std, mean_old, log_std_old).item()
             exact_reverse = gaussian_kl(mean_old, log_std_old, mean, log_std).item()
     return PlaneStatistics(
-        counts=plane_counts(adv_, d, upper=upper, lower=lower, clip_ratio=clip_ratio),
+        counts=_counts(constants, d, upper=upper, lower=lower, clip_ratio=clip_ratio),
         objective_pos=objective_pos,
-        objective_neg=objective_neg,
+        objective_neg=objective - objective_pos,
         objective=objective,
         kl_k1=k1,
         mean_d=-k1,
@@ -101,6 +140,26 @@ def plane_statistics(
         kl_exact_reverse=exact_reverse,
         # gaussian_entropy: per action dimension, averaged over dimensions (and samples).
         entropy=_HALF_LOG_2PI_E + float(np.add.reduce(log_std_, axis=None, dtype=np.float64)) / log_std_.size,
+    )
+
+
+def _counts(constants: EpochConstants, d: np.ndarray, *, upper: float, lower: float, clip_ratio: float) -> PlaneCounts:
+    """:func:`ppg_core.objectives.plane_counts`, on the epoch's precomputed halves of the plane:
+    each count is one comparison over half of the samples."""
+    right, left = d.take(constants.right_index), d.take(constants.left_index)
+    ppo_upper, ppo_lower = ppo_clip_lines(clip_ratio)
+    q1, q4 = int(np.count_nonzero(right > 0)), int(np.count_nonzero(right < 0))
+    q2, q3 = int(np.count_nonzero(left > 0)), int(np.count_nonzero(left < 0))
+    return PlaneCounts(
+        q1=q1,  # A >= 0, d > 0
+        q2=q2,  # A < 0, d > 0
+        q3=q3,  # A < 0, d < 0
+        q4=q4,  # A >= 0, d < 0
+        axis=constants.count - q1 - q2 - q3 - q4,  # d == 0 (or NaN, which the loop refuses first)
+        ppg_clip_upper=int(np.count_nonzero(right > upper)),
+        ppg_clip_lower=int(np.count_nonzero(left < lower)),
+        ppo_clip_upper=int(np.count_nonzero(right > ppo_upper)),
+        ppo_clip_lower=int(np.count_nonzero(left < ppo_lower)),
     )
 
 

@@ -44,12 +44,25 @@ def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.
     Returns:
         ``[N]`` ``log pi(a|s)``.
     """
-    z = (actions - mean) * torch.exp(-log_std)
-    act_dim = actions.shape[-1]
-    # sum_j -z_j^2 / 2 - log sigma_j - log(2 pi) / 2, with the z^2 sum as a product with a ones
-    # vector: torch's reduction over a short last dimension costs several times a BLAS
-    # matrix-vector product, and the policy iterations compute this 81 times an epoch.
-    squares = z.square() @ torch.ones(act_dim, dtype=z.dtype)
+    return gaussian_log_prob_of_squares(standardised_actions(actions, mean, log_std).square(), log_std)
+
+
+def standardised_actions(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """``z = (a - mu) / sigma``, ``[N, act_dim]``."""
+    return (actions - mean) * torch.exp(-log_std)
+
+
+def gaussian_log_prob_of_squares(z_squared: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """``[N]`` ``log pi(a|s) = sum_j -z_j^2 / 2 - log sigma_j - log(2 pi) / 2``, from ``z^2 [N, act_dim]``.
+
+    The second half of :func:`gaussian_log_prob`, apart so that the policy's hand-written
+    backward (:class:`ppg_core.networks.PolicyPass`) can keep ``z``.
+    """
+    act_dim = z_squared.shape[-1]
+    # The z^2 sum as a product with a ones vector: torch's reduction over a short last
+    # dimension costs several times a BLAS matrix-vector product, and the policy iterations
+    # compute this 81 times an epoch.
+    squares = z_squared @ torch.ones(act_dim, dtype=z_squared.dtype)
     return -0.5 * squares - (log_std.sum(dim=-1) + act_dim * _HALF_LOG_2PI)
 
 

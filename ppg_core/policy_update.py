@@ -6,15 +6,16 @@ settings reproduces the recorded snapshots exactly.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ppg_core.diagnostics import PlaneStatistics, plane_statistics
-from ppg_core.networks import GaussianPolicy
-from ppg_core.objectives import Algorithm, gaussian_log_prob, surrogate_terms
+from ppg_core.diagnostics import EpochConstants, PlaneStatistics, plane_statistics
+from ppg_core.networks import GaussianPolicy, PolicyPass
+from ppg_core.objectives import Algorithm, surrogate_terms
 from ppg_core.records import Settings
 from ppg_core.rollout import NonFiniteError
 
@@ -88,12 +89,16 @@ def policy_iterations(
     iterations = settings.max_iterations
     uses_early_stop = algo != "vpg" and settings.target_kl is not None
     first: PlaneStatistics | None = None
-    mean_old, log_std_old = batch.mean_old, batch.log_std_old
+    constants: EpochConstants | None = None
+    if batch.mean_old is not None and batch.log_std_old is not None:
+        constants = EpochConstants.of(batch.advantages, batch.mean_old, batch.log_std_old)
     for iteration in range(iterations + 1):
-        mean, log_std = policy(batch.observations)
-        if mean_old is None or log_std_old is None:  # iteration 0 at theta_old: these are pi_old's
-            mean_old, log_std_old = mean.detach(), log_std.detach().clone()
-        logp = gaussian_log_prob(batch.actions, mean, log_std)
+        forward = policy.log_prob_pass(batch.observations, batch.actions)
+        if constants is None:  # iteration 0 at theta_old: these are pi_old's
+            constants = EpochConstants.of(batch.advantages, forward.mean, forward.log_std)
+        # The objective is where the algorithms differ: autograd differentiates it with
+        # respect to log pi (a graph over [N] vectors); the policy pass does the rest.
+        logp = forward.logp.detach().requires_grad_()
         terms = surrogate_terms(
             algo,
             logp,
@@ -103,22 +108,19 @@ def policy_iterations(
             lower=settings.lower,
             clip_ratio=settings.clip_ratio,
         )
-        objective = terms.mean()
-        if not torch.isfinite(objective):
-            raise NonFiniteError(f"the policy objective is {objective.item()} at policy iteration {iteration}")
-        log_ratio = (logp - batch.logp_old).detach()
+        log_ratio = forward.logp - batch.logp_old
         stats = plane_statistics(
-            adv=batch.advantages,
+            constants,
             log_ratio=log_ratio,
             terms=terms.detach(),
-            mean=mean.detach(),
-            log_std=log_std.detach(),
-            mean_old=mean_old,
-            log_std_old=log_std_old,
+            mean=forward.mean,
+            log_std=forward.log_std,
             upper=settings.upper,
             lower=settings.lower,
             clip_ratio=settings.clip_ratio,
         )
+        if not math.isfinite(stats.objective):  # the float64 sum of the same terms
+            raise NonFiniteError(f"the policy objective is {stats.objective} at policy iteration {iteration}")
         first = first or stats
         early = uses_early_stop and iteration < iterations and stats.kl_k1 > settings.target_kl  # type: ignore[operator]
         final = early or iteration == iterations
@@ -127,11 +129,17 @@ def policy_iterations(
             return PolicyUpdate(iteration, early, first, stats)
         # The boundary between iterations: a paused run shows this snapshot and waits here.
         between_iterations()
-        # Line 13: a step of gradient ascent on the objective.
-        optimizer.zero_grad(set_to_none=True)
-        (-objective).backward()
-        optimizer.step()
+        # Line 13: a step of gradient ascent on the objective (descent on its negative).
+        ascent_step(forward, logp, terms, optimizer)
     raise AssertionError("unreachable: the last iteration always returns")
+
+
+def ascent_step(forward: PolicyPass, logp: torch.Tensor, terms: torch.Tensor, optimizer: torch.optim.Optimizer) -> None:
+    """One optimizer step on ``-mean(terms)``, where ``terms`` are a function of the leaf ``logp``
+    (``forward.logp`` with grad), so ``grad = d(-objective)/d logp`` goes back through ``forward``."""
+    (grad_logp,) = torch.autograd.grad(-terms.mean(), logp)
+    forward.set_gradients(grad_logp)
+    optimizer.step()
 
 
 def as_numpy(log_ratio: torch.Tensor) -> np.ndarray:

@@ -151,7 +151,7 @@ def test_the_snapshots_two_way_kl_is_the_same_sum_as_gaussian_kl() -> None:
 
 def test_a_snapshot_s_statistics_equal_the_reference_functions() -> None:
     """plane_statistics works in numpy; the torch functions of objectives are the reference."""
-    from ppg_core.diagnostics import plane_statistics
+    from ppg_core.diagnostics import EpochConstants, plane_statistics
     from ppg_core.objectives import surrogate_terms
 
     policy, observations, actions, logp_old, adv = make_batch(seed=6, count=2000, act_dim=4)
@@ -164,8 +164,9 @@ def test_a_snapshot_s_statistics_equal_the_reference_functions() -> None:
         logp = gaussian_log_prob(actions, mean, log_std)
     terms = surrogate_terms("ppg", logp, logp_old, adv)
     d = logp - logp_old
-    stats = plane_statistics(adv=adv, log_ratio=d, terms=terms, mean=mean, log_std=log_std, mean_old=mean_old,
-                             log_std_old=log_std_old, upper=0.2, lower=-0.2, clip_ratio=0.2)  # fmt: skip
+    constants = EpochConstants.of(adv, mean_old, log_std_old)
+    stats = plane_statistics(constants, log_ratio=d, terms=terms, mean=mean, log_std=log_std, upper=0.2, lower=-0.2,
+                             clip_ratio=0.2)  # fmt: skip
     right = adv >= 0
     assert stats.objective == pytest.approx(surrogate("ppg", logp, logp_old, adv).item(), rel=1e-5)
     assert stats.objective_pos == pytest.approx((terms * right).sum().item() / 2000, rel=1e-5)

@@ -28,6 +28,22 @@ def mlp(sizes: Sequence[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def tanh_of_linear(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``tanh(inputs @ weight.T + bias)``, computed as ``2 sigmoid(2 y) - 1``.
+
+    The identity is exact; the factor 2 inside is folded into the weights, which is exact
+    too (a power of two). It is here for speed: on this project's 2-core AMD machines torch's
+    tanh (MKL's vector tanh) costs 2.2 times its sigmoid, and the policy iterations
+    evaluate two ``[4000, 64]`` hidden layers 81 times an epoch. Its absolute error is at
+    most 1.8e-7 (torch's tanh: 3e-8), the rounding step of float32 numbers near 1; near 0
+    the result is that absolute step, not a relative one (tests/test_networks.py).
+    """
+    doubled = F.linear(inputs, weight * 2.0, bias * 2.0)
+    if torch.is_grad_enabled() and (inputs.requires_grad or weight.requires_grad or bias.requires_grad):
+        return torch.sigmoid(doubled).mul(2.0).sub_(1.0)  # autograd keeps the sigmoid's output
+    return doubled.sigmoid_().mul_(2.0).sub_(1.0)  # the same values, in place
+
+
 class GaussianPolicy(nn.Module):
     """``pi(a|s) = N(mu(s), diag(exp(log_std))^2)`` with a state-independent ``log_std``."""
 
@@ -69,7 +85,7 @@ class GaussianPolicy(nn.Module):
         layers = self.linear_layers
         inputs = [obs]
         for layer in layers[:-1]:
-            inputs.append(torch.tanh(F.linear(inputs[-1], layer.weight, layer.bias)))
+            inputs.append(tanh_of_linear(inputs[-1], layer.weight, layer.bias))
         return tuple(inputs), F.linear(inputs[-1], layers[-1].weight, layers[-1].bias)
 
 

@@ -18,8 +18,8 @@ if sys.argv[1] == "tuned":
 kept = load_kept_epoch(DEMO_BATCH_PATH)
 rerun_epoch(kept, target_kl=None, max_iterations=20)  # warm up: the heap grows to its working size
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(3):
-    rerun_epoch(kept, target_kl=None, max_iterations=20)
+for _ in range(4):
+    rerun_epoch(kept, target_kl=None, max_iterations=40)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
@@ -32,5 +32,7 @@ def _faults(mode: str) -> int:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_tuned_allocator_cuts_the_page_faults_of_policy_iterations() -> None:
     tuned, default = _faults("tuned"), _faults("default")
-    # Seen here: 3 to 500 against 13 000 to 48 000 for three 20-iteration re-runs.
-    assert tuned * 10 < default, f"{tuned} page faults tuned against {default} with glibc's defaults"
+    # Seen here for four 40-iteration re-runs: 11 to 775 tuned against 5 100 to 21 500 with
+    # glibc's defaults (the policy pass allocates less than autograd did, so the defaults
+    # fault less than the 13 000 to 48 000 of three 20-iteration re-runs they used to).
+    assert tuned * 4 < default, f"{tuned} page faults tuned against {default} with glibc's defaults"

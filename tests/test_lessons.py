@@ -21,7 +21,7 @@ from app.lessons import (
     load_demo_batch,
 )
 from ppg_core.config import ConfigError
-from ppg_core.objectives import PointClass, ppo_clip_lines, surrogate_terms
+from ppg_core.objectives import PointClass, plane_counts, ppo_clip_lines, surrogate_terms
 
 PAPER_BOUNDS = {"upper": 0.2, "lower": -0.2}
 TIGHT = {"upper": 0.05, "lower": -0.05}
@@ -148,10 +148,14 @@ def test_dragging_the_bounds_re_runs_and_recounts(demo: DemoBatch) -> None:
     lesson = lesson_by_key("ppg-iterations")
     tight = lesson.view(demo, **TIGHT, iteration=40)
     loose = lesson.view(demo, **LOOSE, iteration=40)
-    assert tight.counts.ppg_clip_upper > loose.counts.ppg_clip_upper
-    assert tight.counts.ppg_clip_lower > loose.counts.ppg_clip_lower
     assert not np.array_equal(tight.log_ratio, loose.log_ratio), "the iterations were re-run under the new bounds"
     assert not np.array_equal(tight.curves["objective"], loose.curves["objective"])
+    # Recounted under each view's own bounds; on the same cloud, the tighter bounds clip more.
+    for view, bounds in ((tight, TIGHT), (loose, LOOSE)):
+        assert view.counts == plane_counts(view.advantages, view.log_ratio, **bounds, clip_ratio=0.2)
+    tight_cloud_loose_bounds = plane_counts(tight.advantages, tight.log_ratio, **LOOSE, clip_ratio=0.2)
+    assert tight.counts.ppg_clip_upper > tight_cloud_loose_bounds.ppg_clip_upper
+    assert tight.counts.ppg_clip_lower > tight_cloud_loose_bounds.ppg_clip_lower
 
 
 @pytest.mark.parametrize("lesson", LESSONS, ids=lambda lesson: lesson.key)

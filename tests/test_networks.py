@@ -7,8 +7,8 @@ import copy
 import pytest
 import torch
 
-from ppg_core.networks import FusedAdam, GaussianPolicy, adam
-from ppg_core.objectives import ALGORITHMS, surrogate_terms
+from ppg_core.networks import FusedAdam, GaussianPolicy, adam, tanh_of_linear
+from ppg_core.objectives import ALGORITHMS, gaussian_log_prob, surrogate_terms
 
 
 def _policy(seed: int) -> GaussianPolicy:
@@ -73,7 +73,9 @@ def test_the_policy_pass_backward_is_autograd_s_gradient(algo: str) -> None:
         for parameter in policy.parameters():  # away from theta_old, so that some samples clip
             parameter.add_(0.3 * torch.randn(parameter.shape, generator=generator, dtype=torch.float64))
     policy.zero_grad(set_to_none=True)
-    (-surrogate_terms(algo, policy.log_prob(observations, actions), logp_old, advantages).mean()).backward()
+    # The reference: autograd through the plain tanh MLP (nn.Linear and nn.Tanh modules).
+    logp_reference = gaussian_log_prob(actions, policy.mean_net(observations), policy.log_std)
+    (-surrogate_terms(algo, logp_reference, logp_old, advantages).mean()).backward()
     reference = [parameter.grad.clone() for parameter in policy.parameters()]
     policy.zero_grad(set_to_none=True)
 
@@ -103,3 +105,25 @@ def test_the_pass_s_log_density_is_log_prob_bit_for_bit() -> None:
     forward = policy.log_prob_pass(observations, actions)
     assert torch.equal(forward.logp, reference) and torch.equal(forward.mean, mean)
     assert not forward.logp.requires_grad
+    with_autograd = policy.log_prob(observations, actions)  # the out-of-place branch
+    assert with_autograd.requires_grad and torch.equal(with_autograd.detach(), reference)
+
+
+def test_the_hidden_layers_tanh_is_tanh_to_float32_rounding() -> None:
+    """2 sigmoid(2y) - 1 with the 2 in the weights: within 2.5e-7 of tanh, in [-1, 1], odd to rounding."""
+    generator = torch.Generator().manual_seed(10)
+    inputs = torch.randn(4000, 64, generator=generator)
+    weight, bias = 0.6 * torch.randn(64, 64, generator=generator), torch.randn(64, generator=generator)
+    ours = tanh_of_linear(inputs, weight, bias)
+    # tanh in float64 of the same float32 pre-activations (doubling the weights is exact).
+    pre_activations = torch.nn.functional.linear(inputs, weight, bias)
+    assert torch.equal(torch.nn.functional.linear(inputs, 2.0 * weight, 2.0 * bias), 2.0 * pre_activations)
+    reference = torch.tanh(pre_activations.double())
+    assert (ours.double() - reference).abs().max().item() <= 2.5e-7
+    assert ours.min() >= -1.0 and ours.max() <= 1.0 and ours.min() < -0.99 and ours.max() > 0.99
+    assert (tanh_of_linear(-inputs, weight, -bias) + ours).abs().max().item() <= 2.5e-7
+    # The policy's mean against the plain tanh MLP: the same network to float32 rounding.
+    policy = _policy(11)
+    observations = torch.randn(2000, 6, generator=generator)
+    with torch.no_grad():
+        torch.testing.assert_close(policy(observations)[0], policy.mean_net(observations), rtol=0, atol=1e-6)

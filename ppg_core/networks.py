@@ -1,7 +1,9 @@
 """The policy and value networks of the paper (Section "Algorithms and Settings").
 
 Diagonal Gaussian policy whose mean is a tanh MLP and whose log std is a state-independent
-parameter (Spinning Up's ``MLPGaussianActor``); a separate tanh MLP for the value.
+parameter (Spinning Up's ``MLPGaussianActor``); a separate tanh MLP for the value. The
+policy's forward pass and its written-out backward (:class:`PolicyPass`) are what the 80
+policy iterations of an epoch run; the value network trains with autograd.
 """
 
 from __future__ import annotations
@@ -34,9 +36,10 @@ def tanh_of_linear(inputs: torch.Tensor, weight: torch.Tensor, bias: torch.Tenso
     The identity is exact; the factor 2 inside is folded into the weights, which is exact
     too (a power of two). It is here for speed: on this project's 2-core AMD machines torch's
     tanh (MKL's vector tanh) costs 2.2 times its sigmoid, and the policy iterations
-    evaluate two ``[4000, 64]`` hidden layers 81 times an epoch. Its absolute error is at
-    most 1.8e-7 (torch's tanh: 3e-8), the rounding step of float32 numbers near 1; near 0
-    the result is that absolute step, not a relative one (tests/test_networks.py).
+    evaluate two ``[4000, 64]`` hidden layers 81 times an epoch. Its absolute error was at
+    most 1.8e-7 on a dense grid of inputs (the test allows 2.5e-7; torch's tanh: 3e-8), the
+    rounding step of float32 numbers near 1; near 0 the result is off by that absolute
+    step, not by a relative one (tests/test_networks.py).
     """
     doubled = F.linear(inputs, weight * 2.0, bias * 2.0)
     if torch.is_grad_enabled() and (inputs.requires_grad or weight.requires_grad or bias.requires_grad):
@@ -97,8 +100,8 @@ class PolicyPass:
     objective with respect to each ``log pi(a_i|s_i)`` is the one part where the algorithms
     differ (autograd takes it, over ``[N]`` vectors). The rest, through the Gaussian
     log-density and the tanh MLP, is the same for all four and is written out in
-    :meth:`set_gradients`: autograd's graph of it cost a tenth more time than its arithmetic
-    on two cores (``bench/whatif.py``). A test checks it against autograd for every algorithm.
+    :meth:`set_gradients`: with autograd's graph of it, ``bench/whatif.py``'s bare loop took
+    0.445 s against 0.426 s. A test checks it against autograd for every algorithm.
     """
 
     policy: GaussianPolicy
@@ -128,8 +131,7 @@ class PolicyPass:
             for index in range(len(layers) - 1, -1, -1):
                 layer = layers[index]
                 layer.weight.grad = grad.t() @ self.inputs[index]
-                # The column sum as a matrix-vector product: BLAS is faster than torch's reduction.
-                layer.bias.grad = grad.t() @ ones
+                layer.bias.grad = grad.t() @ ones  # the column sums of grad
                 if index:
                     grad = torch.ops.aten.tanh_backward(grad @ layer.weight, self.inputs[index])
             self.policy.log_std.grad = log_std_grad

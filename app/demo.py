@@ -121,7 +121,7 @@ class DemoRoom:
         self.step_buttons.on_click(lambda event: self.step(-1 if event.target.value == "previous" else 1))
         self.upper_input.on_update(lambda _: self.request())
         self.lower_input.on_update(lambda _: self.request())
-        self.iteration_input.on_update(lambda _: self.request())
+        self.iteration_input.on_update(lambda _: None if self._drawing_iteration else self.request())
 
     @staticmethod
     def _add_curves(gui, title: str):
@@ -161,6 +161,7 @@ class DemoRoom:
             return self._drawn.wait_for(lambda: self.views_drawn >= count, timeout=timeout_secs)
 
     _reset_iteration = True
+    _drawing_iteration = False
 
     def _draw_loop(self) -> None:
         while not self._stop.is_set():
@@ -191,9 +192,16 @@ class DemoRoom:
         if (self.iteration_input.min, self.iteration_input.max) != (first, max(last, first + 1)):
             self.iteration_input.min, self.iteration_input.max = first, max(last, first + 1)
         if int(self.iteration_input.value) != view.iteration:
-            self.iteration_input.value = view.iteration
-            self._wanted.clear()  # our own change: the view drawn now already shows it
-        self.heading.content = f"### {self.index + 1} of {len(LESSONS)}: {lesson.title}"
+            # Our own change, which the view drawn now already shows: it requests no redraw
+            # (viser calls the callback synchronously, here). A request that came from a
+            # browser meanwhile (a second "next") stays pending.
+            self._drawing_iteration = True
+            try:
+                self.iteration_input.value = view.iteration
+            finally:
+                self._drawing_iteration = False
+        # The number of the lesson drawn, which a click during its computation may have moved on from.
+        self.heading.content = f"### {LESSONS.index(lesson) + 1} of {len(LESSONS)}: {lesson.title}"
         self.text.content = lesson.text
         self.caption.content = f"**{view.caption}**"
         counts = view.counts

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import pytest
 
 from app.demo import DemoRoom
 from app.lessons import LESSONS, load_demo_batch
 from app.viewer import port_is_free, wait_for_port_free
+from ppg_core.objectives import plane_counts
 
 
 @pytest.fixture(scope="module")
@@ -54,9 +56,36 @@ def test_dragging_a_bound_changes_the_counts_on_the_page(room: DemoRoom) -> None
     redraw(room, lambda: setattr(room.upper_input, "value", 0.05))
     assert room.view.iteration == 40 and room.view.upper == 0.05
     tight = room.view.counts.ppg_clip_upper
-    assert tight > wide, f"u_b 0.05 clips {tight}, u_b 0.2 clips {wide}"
+    assert tight != wide, f"u_b 0.05 clips {tight}, u_b 0.2 clips {wide}"
+    # The re-run's own cloud counted under the old bound: the tighter one clips more of it.
+    same_cloud = plane_counts(room.view.advantages, room.view.log_ratio, upper=0.2, lower=-0.2, clip_ratio=0.2)
+    assert tight > same_cloud.ppg_clip_upper
     assert f"{tight} / " in room.counts.content
     redraw(room, lambda: setattr(room.upper_input, "value", 0.2))
+
+
+def test_a_click_while_a_lesson_is_computed_is_not_lost(room: DemoRoom, monkeypatch) -> None:
+    """A second "next" that lands while the first one's lesson is computed: the page ends on
+    the lesson after it, its number and title agreeing."""
+    redraw(room, lambda: room._select(1))  # iteration-0
+    one_step, after = LESSONS[2], LESSONS[3]
+    plain_view = type(one_step).view
+    clicks: list[str] = []
+
+    def view_with_a_click_inside(lesson, *args, **kwargs):
+        if lesson is one_step and not clicks:
+            clicks.append(lesson.key)
+            room.step(+1)  # the second click, during this computation
+        return plain_view(lesson, *args, **kwargs)
+
+    monkeypatch.setattr(type(one_step), "view", view_with_a_click_inside)
+    room.step(+1)
+    deadline = time.monotonic() + 30
+    while not (room.view is not None and room.view.caption.startswith("PPG iteration") and not room._wanted.is_set()):
+        assert time.monotonic() < deadline, f"the page stayed at {room.heading.content!r}"
+        room.wait_drawn(room.views_drawn + 1, timeout_secs=1.0)
+    assert clicks == [one_step.key] and room.lesson is after
+    assert room.heading.content == f"### 4 of {len(LESSONS)}: {after.title}"
 
 
 def test_the_ppo_lesson_marks_where_the_rules_disagree(room: DemoRoom) -> None:

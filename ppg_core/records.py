@@ -141,10 +141,13 @@ EventKind = Literal[
     "checkpoint",
     "dropped_frames",
     "resume",
+    "resume_inexact",
     "paused",
     "stopped",
     "env_worker_died",
     "live_view_lost",
+    "live_view_back",
+    "robot_view_lost",
 ]
 
 

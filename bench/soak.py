@@ -21,7 +21,8 @@ process's RSS at 10% of the run (the first sample at or past 10% of the env step
 of docs/benchmarks.md: the trainer and each env worker grow by at most ``--max-growth-percent``;
 the rerun server never exceeds the ``--server-memory-limit`` ppg-viz gave it (read from the
 server's own command line). Exit code 0: every target met; 1: a target missed or the run
-failed; 2: bad input. See docs/benchmarks.md for the figures.
+failed; 2: bad input. See docs/benchmarks.md for the figures. About 390 lines: the process
+tree walk, the sampler, the browser and the summary serve this benchmark only.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import tyro
 from playwright.sync_api import sync_playwright
@@ -50,6 +52,7 @@ RENDERER_NICE = 19
 """app/robot.py lowers its render process to this priority; the env workers keep the trainer's."""
 
 PAGE_SIZE_BYTES = os.sysconf("SC_PAGE_SIZE")
+CSV_COLUMNS = ["wall_secs", "env_steps", "pid", "name", "rss_bytes"]
 
 
 @dataclass(frozen=True)
@@ -260,7 +263,7 @@ def final_names(samples: list[Sample]) -> None:
 def write_samples(samples: list[Sample], path: Path) -> None:
     with path.open("w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["wall_secs", "env_steps", "pid", "name", "rss_bytes"])
+        writer.writerow(CSV_COLUMNS)
         writer.writerows([f"{s.wall_secs:.1f}", s.env_steps, s.pid, s.name, s.rss_bytes] for s in samples)
 
 
@@ -285,6 +288,62 @@ def wait_for_urls(output: TrainOutput, process: subprocess.Popen[str], timeout_s
         time.sleep(0.2)
 
 
+@dataclass
+class Sampler:
+    """Every sample taken so far, its CSV (written as it comes), the server's limit and the browser's totals."""
+
+    writer: Any
+    samples: list[Sample] = field(default_factory=list)
+    browser_bytes: list[int] = field(default_factory=list)
+    limit_bytes: int | None = None
+
+    def sample(self, root_pid: int, env_steps: int, wall_secs: float) -> None:
+        ours = descendants(root_pid)
+        for pid in ours:
+            rss = rss_bytes(pid)
+            if rss is None:
+                continue
+            name = process_name(pid, root_pid)
+            if name.startswith("rerun server") and self.limit_bytes is None:
+                self.limit_bytes = memory_limit_bytes(command_line(pid))
+            self.samples.append(Sample(wall_secs, env_steps, pid, name, rss))
+            self.writer.writerow([f"{wall_secs:.1f}", env_steps, pid, name, rss])
+        # Everything else under this process is Playwright's driver and the Chromium it started.
+        chromium = [pid for pid in descendants(os.getpid())[1:] if pid not in ours and "chrom" in
+                    " ".join(command_line(pid)[:1]).lower()]  # fmt: skip
+        self.browser_bytes.append(sum(rss_bytes(pid) or 0 for pid in chromium))
+        trainer = next((s.rss_bytes for s in reversed(self.samples) if s.name == "trainer"), 0)
+        print(f"soak: {wall_secs:7.0f} s  {env_steps:>9,} steps  trainer {megabytes(trainer).strip()}  "
+              f"browser {megabytes(self.browser_bytes[-1]).strip()}", flush=True)  # fmt: skip
+
+
+def watch(process: subprocess.Popen[str], output: TrainOutput, options: Options, executable: str, sampler: Sampler,
+          started: float) -> None:  # fmt: skip
+    """A Chromium tab on each page, and a sample every --sample-secs (and at the final epoch) until the run ends;
+    ``started``: when the train command started (monotonic seconds), from which the samples' times count."""
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=executable, args=CHROMIUM_FLAGS)
+        crashed: list[str] = []
+        pages = []
+        for page_name in ("live view", "control room"):
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.on("crash", lambda crashed_page: crashed.append(crashed_page.url))
+            page.goto(output.urls[page_name])
+            pages.append(page)
+        print(f"soak: a Chromium tab on each of {output.urls}", flush=True)
+        next_sample, final_taken = time.monotonic(), False
+        while process.poll() is None:
+            final_now = output.final_epoch_seen.is_set() and not final_taken
+            if time.monotonic() >= next_sample or final_now:
+                final_taken |= final_now
+                next_sample = time.monotonic() + options.sample_secs
+                sampler.sample(process.pid, output.env_steps, time.monotonic() - started)
+            pages[0].wait_for_timeout(200)  # keeps Playwright's event loop turning
+        if crashed:
+            print(f"soak: a Chromium tab crashed during the run: {', '.join(crashed)}", flush=True)
+        browser.close()
+
+
 def main(options: Options) -> int:
     if options.total_steps <= 0 or options.sample_secs <= 0:
         print("soak: --total-steps and --sample-secs must be positive", file=sys.stderr)
@@ -305,65 +364,26 @@ def main(options: Options) -> int:
     output = TrainOutput()
     reader = threading.Thread(target=read_train_output, args=(process.stdout, output, options.out / "train.log"), daemon=True)  # fmt: skip
     reader.start()
-    samples: list[Sample] = []
-    browser_bytes: list[int] = []
-    limit_bytes: int | None = None
     try:
         wait_for_urls(output, process)
-        with sync_playwright() as playwright:
-            browser = playwright.chromium.launch(executable_path=executable, args=CHROMIUM_FLAGS)
-            crashed: list[str] = []
-            pages = []
-            for page_name in ("live view", "control room"):
-                page = browser.new_page(viewport={"width": 1600, "height": 1000})
-                page.on("crash", lambda crashed_page: crashed.append(crashed_page.url))
-                page.goto(output.urls[page_name])
-                pages.append(page)
-            print(f"soak: a Chromium tab on each of {output.urls}", flush=True)
-            with (options.out / "samples.csv").open("w", newline="") as handle:
-                writer = csv.writer(handle)
-                writer.writerow(["wall_secs", "env_steps", "pid", "name", "rss_bytes"])
-                next_sample, final_taken = time.monotonic(), False
-                while process.poll() is None:
-                    final_now = output.final_epoch_seen.is_set() and not final_taken
-                    if time.monotonic() >= next_sample or final_now:
-                        final_taken |= final_now
-                        next_sample = time.monotonic() + options.sample_secs
-                        wall = time.monotonic() - started
-                        ours = descendants(process.pid)
-                        for pid in ours:
-                            rss = rss_bytes(pid)
-                            if rss is None:
-                                continue
-                            name = process_name(pid, process.pid)
-                            if name.startswith("rerun server") and limit_bytes is None:
-                                limit_bytes = memory_limit_bytes(command_line(pid))
-                            samples.append(Sample(wall, output.env_steps, pid, name, rss))
-                            writer.writerow([f"{wall:.1f}", output.env_steps, pid, name, rss])
-                        browser_pids = [pid for pid in descendants(os.getpid())[1:] if pid not in ours]
-                        browser_bytes.append(sum(rss_bytes(pid) or 0 for pid in browser_pids
-                                                 if "chrom" in " ".join(command_line(pid)[:1]).lower()))  # fmt: skip
-                        handle.flush()
-                        print(f"soak: {wall:7.0f} s  {output.env_steps:>9,} steps  "
-                              f"trainer {megabytes(next((s.rss_bytes for s in reversed(samples) if s.name == 'trainer'), 0)).strip()}  "
-                              f"browser {megabytes(browser_bytes[-1]).strip()}", flush=True)  # fmt: skip
-                    pages[0].wait_for_timeout(200)  # keeps Playwright's event loop turning
-            if crashed:
-                print(f"soak: a Chromium tab crashed during the run: {', '.join(crashed)}", flush=True)
-            browser.close()
+        with (options.out / "samples.csv").open("w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(CSV_COLUMNS)
+            sampler = Sampler(writer)
+            watch(process, output, options, executable, sampler, started)
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGTERM)
             process.wait(60)
     reader.join(10)
     wall_secs = time.monotonic() - started
-    rate = sorted(output.steps_per_second)
-    median_rate = rate[len(rate) // 2] if rate else float("nan")
-    print(f"\nsoak: ppg-viz train exited with code {process.returncode} after {wall_secs:.0f} s, "
-          f"{output.env_steps:,} env steps, median epoch {median_rate:.0f} steps/s; samples in {options.out / 'samples.csv'}")  # fmt: skip
-    final_names(samples)
-    write_samples(samples, options.out / "samples.csv")
-    met = summarize(samples, options, limit_bytes, browser_bytes)
+    rates = sorted(output.steps_per_second)
+    median_rate = rates[len(rates) // 2] if rates else float("nan")
+    print(f"\nsoak: ppg-viz train exited with code {process.returncode} after {wall_secs:.0f} s, {output.env_steps:,} env "
+          f"steps, median epoch {median_rate:.0f} steps/s; samples in {options.out / 'samples.csv'}")  # fmt: skip
+    final_names(sampler.samples)
+    write_samples(sampler.samples, options.out / "samples.csv")
+    met = summarize(sampler.samples, options, sampler.limit_bytes, sampler.browser_bytes)
     if process.returncode != 0 or output.env_steps < options.total_steps:
         print(f"soak: the run did not finish (exit code {process.returncode}): see {options.out / 'train.log'}")
         return 1

@@ -68,10 +68,10 @@ class Options:
     """Folder for the run folder (run/) and the samples (samples.csv); the run folder must not exist yet."""
     train_args: str = ""
     """More flags for ppg-viz train, as one shell-quoted string: --train-args="--robot-every 2 --seed 1"."""
-    port: int = 19876
-    """rerun's gRPC port (ppg-viz takes the next free one if taken; the others' tests use the defaults)."""
-    web_port: int = 19090
-    control_port: int = 18080
+    port: int = 39876
+    """rerun's gRPC port (ppg-viz takes the next free one if taken; away from the defaults and the tests' 19876 and 29876)."""
+    web_port: int = 39090
+    control_port: int = 38080
     chromium: str = "chromium"
     """The Chromium executable (Debian's; playwright install cannot download here)."""
 

@@ -11,7 +11,8 @@ memory (``VmRSS`` of ``/proc/PID/status``), naming each by its command line: the
 its env workers and the robot render process (multiprocessing "spawn" children, told apart
 by the render process's lowest CPU priority, nice 19), the rerun server (the ``rerun``
 console script and the native server under it). Chromium's processes are the browser's,
-not ppg-viz's: their total is reported on its own line. A last sample is taken when the
+not ppg-viz's: their total is reported on its own line, and each sample sets their threads
+to the lowest priority (as root, Chromium raises its renderer above the trainer's). A last sample is taken when the
 final epoch's line appears, while the env workers still run.
 
 The samples go to a CSV (one row per process per sample; written as they come, and again at the
@@ -21,12 +22,13 @@ process's RSS at 10% of the run (the first sample at or past 10% of the env step
 of docs/benchmarks.md: the trainer and each env worker grow by at most ``--max-growth-percent``;
 the rerun server never exceeds the ``--server-memory-limit`` ppg-viz gave it (read from the
 server's own command line). Exit code 0: every target met; 1: a target missed or the run
-failed; 2: bad input. See docs/benchmarks.md for the figures. About 390 lines: the process
+failed; 2: bad input. See docs/benchmarks.md for the figures. About 410 lines: the process
 tree walk, the sampler, the browser and the summary serve this benchmark only.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import re
@@ -50,6 +52,9 @@ CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader"
 
 RENDERER_NICE = 19
 """app/robot.py lowers its render process to this priority; the env workers keep the trainer's."""
+
+BYSTANDER_NICE = 19
+"""The priority Chromium's threads are given at every sample (the browser is a bystander here)."""
 
 PAGE_SIZE_BYTES = os.sysconf("SC_PAGE_SIZE")
 CSV_COLUMNS = ["wall_secs", "env_steps", "pid", "name", "rss_bytes"]
@@ -201,6 +206,18 @@ def memory_limit_bytes(argv: list[str]) -> int | None:
     return int(text.removesuffix("B"))
 
 
+def lower_priority(pid: int) -> None:
+    """Every thread of ``pid`` to nice 19. Chromium run as root raises its renderer to nice -8,
+    which a user's browser cannot do; on 2 shared cores it would take the trainer's CPU."""
+    try:
+        threads = [int(task.name) for task in Path(f"/proc/{pid}/task").iterdir()]
+    except OSError:
+        return
+    for thread in threads:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, thread, BYSTANDER_NICE)
+
+
 def growth_percent(early_bytes: int, late_bytes: int) -> float:
     """Growth of resident memory from ``early_bytes`` to ``late_bytes``, in percent of the early value."""
     return 100.0 * (late_bytes - early_bytes) / early_bytes
@@ -312,6 +329,8 @@ class Sampler:
         chromium = [pid for pid in descendants(os.getpid())[1:] if pid not in ours and "chrom" in
                     " ".join(command_line(pid)[:1]).lower()]  # fmt: skip
         self.browser_bytes.append(sum(rss_bytes(pid) or 0 for pid in chromium))
+        for pid in chromium:
+            lower_priority(pid)
         trainer = next((s.rss_bytes for s in reversed(self.samples) if s.name == "trainer"), 0)
         print(f"soak: {wall_secs:7.0f} s  {env_steps:>9,} steps  trainer {megabytes(trainer).strip()}  "
               f"browser {megabytes(self.browser_bytes[-1]).strip()}", flush=True)  # fmt: skip

@@ -21,6 +21,21 @@ from ppg_core.config import ConfigError, TrainConfig
 from ppg_core.epoch_batch import TrainingBatch
 from ppg_core.networks import GaussianPolicy, ValueFunction, set_learning_rate
 from ppg_core.records import Settings
+from ppg_core.vector_env import EnvReplay
+
+
+@dataclass(frozen=True)
+class EnvPosition:
+    """Where every env stands between two epochs: all the next roll-out starts from, so a
+    resumed run continues as if it had never stopped (docs/recording.md, "Resuming")."""
+
+    replays: list[EnvReplay]
+    """What re-creates each env's simulator where it stands, and the observation its next
+    action is drawn for (see :class:`ppg_core.vector_env.EnvReplay`)."""
+    episode_returns: np.ndarray
+    """``[E]`` the return so far of each env's current episode."""
+    episode_lengths: np.ndarray
+    """``[E]`` the steps so far of each env's current episode."""
 
 
 @dataclass(frozen=True)
@@ -33,6 +48,8 @@ class Progress:
     env_steps: int
     episodes_started: np.ndarray | None
     """``[E]`` episodes each env has begun (None before the first epoch)."""
+    envs: EnvPosition | None = None
+    """None before the first epoch, and in checkpoints of ppg-viz before exact resume."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +66,8 @@ def checkpoint_state(config: TrainConfig, progress: Progress, learners: Learners
     """``checkpoints/last.pt``'s content after an epoch; ``settings`` are the steered ones."""
     started = progress.episodes_started
     return {
+        **_env_position_state(progress.envs),
+        "torch_random_state": torch.get_rng_state(),
         "env": config.env,
         "algo": config.algo,
         "epochs_done": progress.epochs_done,
@@ -62,6 +81,42 @@ def checkpoint_state(config: TrainConfig, progress: Progress, learners: Learners
         "settings": dataclasses.asdict(settings),
         "config_settings": dataclasses.asdict(config.settings),
     }
+
+
+def _env_position_state(position: EnvPosition | None) -> dict[str, Any]:
+    if position is None:
+        return {}
+    return {
+        "episode_returns_so_far": torch.from_numpy(position.episode_returns.copy()),
+        "episode_lengths_so_far": torch.from_numpy(position.episode_lengths.copy()),
+        "env_replays": [
+            {
+                "seed": replay.seed,
+                "reset_random_state": replay.reset_random_state,
+                "actions": torch.from_numpy(replay.actions.copy()),
+                "observation": torch.from_numpy(replay.observation.copy()),
+            }
+            for replay in position.replays
+        ],
+    }
+
+
+def _env_position(state: dict[str, Any]) -> EnvPosition | None:
+    if "env_replays" not in state:  # a checkpoint from before exact resume
+        return None
+    return EnvPosition(
+        replays=[
+            EnvReplay(
+                int(replay["seed"]),
+                str(replay["reset_random_state"]),
+                replay["actions"].numpy(),
+                replay["observation"].numpy(),
+            )
+            for replay in state["env_replays"]
+        ],
+        episode_returns=state["episode_returns_so_far"].numpy(),
+        episode_lengths=state["episode_lengths_so_far"].numpy(),
+    )
 
 
 def restore_checkpoint(
@@ -85,13 +140,20 @@ def restore_checkpoint(
     learners.value.load_state_dict(state["value"])
     learners.policy_optimizer.load_state_dict(state["policy_optimizer"])
     learners.value_optimizer.load_state_dict(state["value_optimizer"])
+    if "torch_random_state" in state:
+        torch.set_rng_state(state["torch_random_state"])
     started = state["episodes_started"]
+    position = _env_position(state)
+    if started is not None:
+        started = started.numpy().astype(np.int64)
+        if position is None:  # the envs restart, so every env begins a new episode
+            started = started + 1
     progress = Progress(
         epochs_done=int(state["epochs_done"]),
         updates_done=int(state["update"]),
         env_steps=int(state["env_steps"]),
-        # A resume restarts the envs, so every env begins a new episode.
-        episodes_started=None if started is None else started.numpy().astype(np.int64) + 1,
+        episodes_started=started,
+        envs=position,
     )
     steered = Settings(**state["settings"])
     saved_from_config = state["config_settings"]

@@ -28,15 +28,23 @@ class EpisodeTracker:
         num_envs: ``E``.
         episodes_started: ``[E]`` episodes each env has begun so far (restored on resume);
             None: one each, the episodes the envs' first reset begins.
+        returns, lengths: ``[E]`` return and steps so far of each env's current episode
+            (restored on an exact resume); None: zero, new episodes.
     """
 
-    def __init__(self, num_envs: int, episodes_started: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        episodes_started: np.ndarray | None = None,
+        returns: np.ndarray | None = None,
+        lengths: np.ndarray | None = None,
+    ) -> None:
         self.num_envs = num_envs
         self.episodes_started: np.ndarray = (
-            np.ones(num_envs, dtype=np.int64) if episodes_started is None else episodes_started
+            np.ones(num_envs, dtype=np.int64) if episodes_started is None else episodes_started.copy()
         )
-        self.returns = np.zeros(num_envs)
-        self.lengths = np.zeros(num_envs, dtype=np.int64)
+        self.returns = np.zeros(num_envs) if returns is None else returns.astype(np.float64)
+        self.lengths = np.zeros(num_envs, dtype=np.int64) if lengths is None else lengths.astype(np.int64)
 
     @property
     def episode_ids(self) -> np.ndarray:

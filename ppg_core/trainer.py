@@ -21,7 +21,14 @@ import numpy as np
 import torch
 
 from ppg_core.algorithms import algorithm
-from ppg_core.checkpoints import Learners, Progress, checkpoint_state, kept_epoch_state, restore_checkpoint
+from ppg_core.checkpoints import (
+    EnvPosition,
+    Learners,
+    Progress,
+    checkpoint_state,
+    kept_epoch_state,
+    restore_checkpoint,
+)
 from ppg_core.config import TrainConfig, usable_cores
 from ppg_core.control import Control
 from ppg_core.diagnostics import PlaneStatistics
@@ -103,6 +110,7 @@ class Trainer:
         self.update = 0
         self.env_steps = 0
         self.episodes_started: np.ndarray | None = None
+        self.env_position: EnvPosition | None = None
 
         run_dir = Path(run_dir)
         if resume:
@@ -124,7 +132,7 @@ class Trainer:
 
     @property
     def progress(self) -> Progress:
-        return Progress(self.epoch, self.update, self.env_steps, self.episodes_started)
+        return Progress(self.epoch, self.update, self.env_steps, self.episodes_started, self.env_position)
 
     def _restore(self) -> None:
         progress, self.settings = restore_checkpoint(
@@ -132,6 +140,7 @@ class Trainer:
         )
         self.epoch, self.update, self.env_steps = progress.epochs_done, progress.updates_done, progress.env_steps
         self.episodes_started = progress.episodes_started
+        self.env_position = progress.envs
 
     # ---- telling observers -----------------------------------------------------------------
 
@@ -170,19 +179,12 @@ class Trainer:
         )
         for observer in self.observers:
             observer.on_run_start(info)
-        if self.resumed:
-            self._event(
-                "resume", f"resumed at epoch {self.epoch} ({self.env_steps} env steps) from checkpoints/last.pt"
-            )
-        # Env seeds depend on the epoch the envs start at, so a resumed run is reproducible too.
-        seeds = np.random.SeedSequence([config.seed, self.epoch]).generate_state(config.num_envs).tolist()
-        envs = VectorEnv(config.env, config.max_episode_steps, [int(seed) for seed in seeds], workers=config.workers)
+        envs, tracker = self._start_envs()
         status: RunStatus = "finished"
         reason = ""
         started = time.perf_counter()
         try:
             observations = envs.first_observations
-            tracker = EpisodeTracker(config.num_envs, episodes_started=self.episodes_started)
             while self.epoch < self.total_epochs:
                 self._apply_control()
                 self.control.wait_at("epoch")
@@ -211,6 +213,55 @@ class Trainer:
                 observer.on_run_end()
             self._record_notes()  # what the observers said while ending
         return RunResult(status, self.epoch, self.files.run_dir, reason)
+
+    def _start_envs(self) -> tuple[VectorEnv, EpisodeTracker]:
+        """The envs and their episodes in flight: new, or where the checkpoint left them.
+
+        A resume replays every env's episode so far in a new env (:class:`ppg_core.vector_env.EnvReplay`)
+        and checks that it comes back to the observation the checkpoint saved: then the run
+        goes on exactly as if it had never stopped. An env that does not come back (its
+        dynamics are not deterministic) goes on from where the replay left it, and an event
+        says the run resumed inexactly.
+        """
+        config = self.config
+        position = self.env_position
+        if position is None:
+            # Env seeds depend on the epoch the envs start at, so even a restart is reproducible.
+            seeds = np.random.SeedSequence([config.seed, self.epoch]).generate_state(config.num_envs).tolist()
+            envs = VectorEnv(
+                config.env, config.max_episode_steps, [int(seed) for seed in seeds], workers=config.workers
+            )
+            if self.resumed:
+                self._event(
+                    "resume", f"resumed at epoch {self.epoch} ({self.env_steps} env steps) from checkpoints/last.pt"
+                )
+                self._event(
+                    "resume_inexact",
+                    "checkpoints/last.pt holds no env state (an older ppg-viz wrote it): the envs restart "
+                    "with new episodes, so the run goes on as a different run",
+                )
+            return envs, EpisodeTracker(config.num_envs, episodes_started=self.episodes_started)
+        replays = position.replays
+        envs = VectorEnv(
+            config.env, config.max_episode_steps, [replay.seed for replay in replays],
+            workers=config.workers, replays=replays,
+        )  # fmt: skip
+        differ = envs.not_restored
+        where = f"resumed at epoch {self.epoch} ({self.env_steps} env steps) from checkpoints/last.pt"
+        if differ:
+            self._event("resume", where)
+            self._event(
+                "resume_inexact",
+                f"{config.env}: replaying the episode in flight did not bring env {', '.join(map(str, differ))} "
+                "back to its saved observation (its dynamics are not deterministic); the run goes on from "
+                "where the replay left it, so it is not the uninterrupted run",
+            )
+        else:
+            self._event("resume", f"{where}, exactly: every env replayed to where it stood")
+        tracker = EpisodeTracker(
+            config.num_envs, self.episodes_started, position.episode_returns, position.episode_lengths
+        )
+        return envs, tracker
 
     def _kept(self) -> str:
         """What the run folder keeps for ``--resume``, said in words."""
@@ -253,7 +304,8 @@ class Trainer:
         value_before, value_after, value_steps = self._fit_value(batch)
 
         self.epoch += 1
-        self.episodes_started = tracker.episodes_started
+        self.episodes_started = tracker.episodes_started.copy()
+        self.env_position = EnvPosition(envs.replays(), tracker.returns.copy(), tracker.lengths.copy())
         epoch_secs = time.perf_counter() - epoch_started
         record = EpochRecord(
             epoch=self.epoch - 1,

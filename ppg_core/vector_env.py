@@ -6,13 +6,13 @@ Actions are passed to the envs exactly as sampled (see :mod:`ppg_core.envs`).
 from __future__ import annotations
 
 import itertools
+import json
 import multiprocessing as mp
 import signal
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import TypeVar
 
-import gymnasium as gym
 import numpy as np
 
 from ppg_core.envs import make_env, quiet_native_output
@@ -74,29 +74,91 @@ class VectorStep:
         )
 
 
-def _step_env(
-    env: gym.Env, action: np.ndarray, probe: SimulatorProbe | None = None
-) -> tuple[np.ndarray, float, bool, bool, np.ndarray | None, np.ndarray | None]:
-    observation, reward, terminated, truncated, _ = env.step(action)
-    state = probe.capture() if probe is not None else None  # the moment the step ended, before a reset
-    final = None
-    if terminated or truncated:
-        final = observation
-        observation, _ = env.reset()
-    return observation, float(reward), bool(terminated), bool(truncated), final, state
+@dataclass(frozen=True)
+class EnvReplay:
+    """What brings one env back to where it stands, in a new process (an exact resume).
+
+    An env's state is a function of its seed, the random state its current episode's reset
+    drew from, and the actions since: re-creating it, resetting from that random state and
+    stepping those actions gives it back bit for bit, for any env whose dynamics are
+    deterministic (the Bullet and MuJoCo envs are; :class:`VectorEnv` checks it by the
+    observation). No simulator-specific state has to be saved.
+    """
+
+    seed: int
+    """The seed of the env's first reset."""
+    reset_random_state: str
+    """JSON of ``env.unwrapped.np_random``'s bit-generator state just before the current
+    episode's reset; empty while the env is in its first episode (reset with ``seed``)."""
+    actions: np.ndarray
+    """``[steps, act_dim]`` the current episode's actions so far, as the env received them."""
+    observation: np.ndarray
+    """``[obs_dim]`` where the env stands (its observation, at full precision): a replay
+    that does not come back to it was not exact."""
+
+
+class _ReplayableEnv:
+    """One env that keeps what :class:`EnvReplay` needs as it steps (same-step autoreset)."""
+
+    def __init__(self, env_id: str, max_episode_steps: int, seed: int, replay: EnvReplay | None) -> None:
+        self.env = make_env(env_id, max_episode_steps)
+        self.seed = seed
+        with quiet_native_output():  # pybullet connects (and prints) on the first reset
+            self.observation: np.ndarray = self.env.reset(seed=seed)[0]
+        self.env.action_space.seed(seed)
+        self.reset_random_state = ""
+        self.actions: list[np.ndarray] = []
+        if replay is not None:
+            self._replay(replay)
+
+    def _replay(self, replay: EnvReplay) -> None:
+        if replay.reset_random_state:
+            self._reset(json.loads(replay.reset_random_state))
+        for action in replay.actions:
+            if self.step(action)[4] is not None:  # it ended where the original did not: not deterministic
+                return
+
+    def _reset(self, random_state: dict[str, object] | None = None) -> None:
+        # Set in place: the Bullet envs' robots share this Generator object with the env.
+        generator = self.env.unwrapped.np_random
+        if random_state is not None:
+            generator.bit_generator.state = random_state
+        self.reset_random_state = json.dumps(generator.bit_generator.state)
+        self.actions = []
+        self.observation = self.env.reset()[0]
+
+    def step(
+        self, action: np.ndarray, probe: SimulatorProbe | None = None
+    ) -> tuple[np.ndarray, float, bool, bool, np.ndarray | None, np.ndarray | None]:
+        """``(next observation, reward, terminated, truncated, final observation or None,
+        simulator state or None)``; an episode that ends is reset at once."""
+        observation, reward, terminated, truncated, _ = self.env.step(action)
+        self.actions.append(np.array(action, copy=True))
+        state = probe.capture() if probe is not None else None  # the moment the step ended, before a reset
+        final = None
+        self.observation = observation
+        if terminated or truncated:
+            final = observation
+            self._reset()
+        return self.observation, float(reward), bool(terminated), bool(truncated), final, state
+
+    def replay_state(self) -> EnvReplay:
+        empty = np.zeros((0, *(self.env.action_space.shape or ())), dtype=np.float32)
+        actions = np.stack(self.actions) if self.actions else empty
+        return EnvReplay(self.seed, self.reset_random_state, actions, np.array(self.observation, copy=True))
 
 
 class _EnvGroup:
     """Envs stepped one after the other in the current process; the body of every worker."""
 
-    def __init__(self, env_id: str, max_episode_steps: int, seeds: list[int]) -> None:
-        self.envs = [make_env(env_id, max_episode_steps) for _ in seeds]
-        with quiet_native_output():  # pybullet connects (and prints) on the first reset
-            self.first_observations = np.stack(
-                [env.reset(seed=seed)[0] for env, seed in zip(self.envs, seeds, strict=True)]
-            )
-        for env, seed in zip(self.envs, seeds, strict=True):
-            env.action_space.seed(seed)
+    def __init__(
+        self, env_id: str, max_episode_steps: int, seeds: list[int], replays: list[EnvReplay] | None = None
+    ) -> None:
+        self.envs = [
+            _ReplayableEnv(env_id, max_episode_steps, seed, None if replays is None else replays[index])
+            for index, seed in enumerate(seeds)
+        ]
+        self.first_observations = np.stack([env.observation for env in self.envs])
         self._probe: SimulatorProbe | None = None
         self._probe_checked = False
         self._record_steps_left = 0
@@ -104,8 +166,11 @@ class _EnvGroup:
     def record_states(self, steps: int) -> None:
         """Capture the first env's simulator state after each of the next ``steps`` steps."""
         if not self._probe_checked:
-            self._probe, self._probe_checked = probe_for(self.envs[0]), True
+            self._probe, self._probe_checked = probe_for(self.envs[0].env), True
         self._record_steps_left = steps if self._probe is not None else 0
+
+    def replays(self) -> list[EnvReplay]:
+        return [env.replay_state() for env in self.envs]
 
     def step(self, actions: np.ndarray) -> VectorStep:
         count = len(self.envs)
@@ -118,8 +183,8 @@ class _EnvGroup:
         state = None
         for index, env in enumerate(self.envs):
             probe = self._probe if recording and index == 0 else None
-            observation, rewards[index], terminated[index], truncated[index], final, captured = _step_env(
-                env, actions[index], probe
+            observation, rewards[index], terminated[index], truncated[index], final, captured = env.step(
+                actions[index], probe
             )
             observations[index] = observation
             if final is not None:
@@ -132,17 +197,21 @@ class _EnvGroup:
 
     def close(self) -> None:
         for env in self.envs:
-            env.close()
+            env.env.close()
 
 
-def _worker(connection: Connection, env_id: str, max_episode_steps: int, seeds: list[int]) -> None:
+def _worker(
+    connection: Connection, env_id: str, max_episode_steps: int, seeds: list[int], replays: list[EnvReplay] | None
+) -> None:
     try:
-        group = _EnvGroup(env_id, max_episode_steps, seeds)
+        group = _EnvGroup(env_id, max_episode_steps, seeds, replays)
         connection.send(("ready", group.first_observations))
         while True:
             command, payload = connection.recv()
             if command == "step":
                 connection.send(("ok", group.step(payload)))
+            elif command == "replays":
+                connection.send(("ok", group.replays()))
             elif command == "record":  # no answer: the next step's answers carry the states
                 group.record_states(payload)
             elif command == "close":
@@ -161,9 +230,24 @@ class VectorEnv:
     Each env is seeded with its own seed (``seeds[i]``), so a run is reproducible for a
     given seed and number of envs. Episodes that end are reset at once and their final
     observation is handed back for bootstrapping (gymnasium's "same-step" autoreset).
+
+    With ``replays`` (from :meth:`replays` of an earlier vector, say before a kill), every
+    env is brought back to where that one stood; :attr:`first_observations` is then where
+    they came back to, and :attr:`not_restored` lists the envs whose observation differs
+    from the one saved in their replay (an env whose dynamics are not deterministic).
     """
 
-    def __init__(self, env_id: str, max_episode_steps: int, seeds: list[int], *, workers: int) -> None:
+    def __init__(
+        self,
+        env_id: str,
+        max_episode_steps: int,
+        seeds: list[int],
+        *,
+        workers: int,
+        replays: list[EnvReplay] | None = None,
+    ) -> None:
+        if replays is not None and len(replays) != len(seeds):
+            raise ValueError(f"{len(replays)} env replays for {len(seeds)} envs")
         self.num_envs = len(seeds)
         self.env_id = env_id
         self._connections: list[Connection] = []
@@ -172,9 +256,11 @@ class VectorEnv:
         self._local: _EnvGroup | None = None
         self._local_pending = np.empty(0)
         self._ready: list[Connection] = []
+        self.not_restored: list[int] = []
         if self.num_envs == 1 or workers <= 1:
-            self._local = _EnvGroup(env_id, max_episode_steps, seeds)
+            self._local = _EnvGroup(env_id, max_episode_steps, seeds, replays)
             self.first_observations = self._local.first_observations
+            self._check_restored(replays)
             return
         workers = min(workers, self.num_envs)
         context = mp.get_context("spawn")  # fork after torch and pybullet have started is unsafe
@@ -182,7 +268,15 @@ class VectorEnv:
         for start, stop in itertools.pairwise(bounds):
             parent, child = context.Pipe()
             process = context.Process(
-                target=_worker, args=(child, env_id, max_episode_steps, seeds[start:stop]), daemon=True
+                target=_worker,
+                args=(
+                    child,
+                    env_id,
+                    max_episode_steps,
+                    seeds[start:stop],
+                    None if replays is None else replays[start:stop],
+                ),
+                daemon=True,
             )
             process.start()
             child.close()
@@ -191,6 +285,15 @@ class VectorEnv:
             self._slices.append(slice(int(start), int(stop)))
         firsts = [self._receive(connection, np.ndarray) for connection in self._connections]
         self.first_observations = np.concatenate(firsts)
+        self._check_restored(replays)
+
+    def _check_restored(self, replays: list[EnvReplay] | None) -> None:
+        if replays is not None:
+            self.not_restored = [
+                index
+                for index, replay in enumerate(replays)
+                if not np.array_equal(self.first_observations[index], replay.observation)
+            ]
 
     def _receive(self, connection: Connection, kind: type[_Payload]) -> _Payload:
         """A worker's answer: ``kind`` is what the command sent to it gives (the first
@@ -221,6 +324,19 @@ class VectorEnv:
             self._connections[0].send(("record", steps))
         except (BrokenPipeError, ConnectionResetError) as error:
             raise self._died(0) from error
+
+    def replays(self) -> list[EnvReplay]:
+        """What brings every env back to where it stands now (between two steps), in env order."""
+        if self._local is not None:
+            return self._local.replays()
+        replays: list[EnvReplay] = []
+        for worker, connection in enumerate(self._connections):
+            try:
+                connection.send(("replays", None))
+            except (BrokenPipeError, ConnectionResetError) as error:
+                raise self._died(worker) from error
+            replays += self._receive(connection, list)
+        return replays
 
     def send(self, group: int, actions: np.ndarray) -> None:
         """Start stepping one group's envs with ``actions [group size, act_dim]``."""

@@ -41,7 +41,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TextIO
 
 import tyro
 from playwright.sync_api import sync_playwright
@@ -309,7 +309,7 @@ def wait_for_urls(output: TrainOutput, process: subprocess.Popen[str], timeout_s
 class Sampler:
     """Every sample taken so far, its CSV (written as it comes), the server's limit and the browser's totals."""
 
-    writer: Any
+    csv_file: TextIO
     samples: list[Sample] = field(default_factory=list)
     browser_bytes: list[int] = field(default_factory=list)
     limit_bytes: int | None = None
@@ -324,7 +324,8 @@ class Sampler:
             if name.startswith("rerun server") and self.limit_bytes is None:
                 self.limit_bytes = memory_limit_bytes(command_line(pid))
             self.samples.append(Sample(wall_secs, env_steps, pid, name, rss))
-            self.writer.writerow([f"{wall_secs:.1f}", env_steps, pid, name, rss])
+            csv.writer(self.csv_file).writerow([f"{wall_secs:.1f}", env_steps, pid, name, rss])
+        self.csv_file.flush()  # a run still going can be read (and one that dies keeps its samples)
         # Everything else under this process is Playwright's driver and the Chromium it started.
         chromium = [pid for pid in descendants(os.getpid())[1:] if pid not in ours and "chrom" in
                     " ".join(command_line(pid)[:1]).lower()]  # fmt: skip
@@ -386,9 +387,8 @@ def main(options: Options) -> int:
     try:
         wait_for_urls(output, process)
         with (options.out / "samples.csv").open("w", newline="") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(CSV_COLUMNS)
-            sampler = Sampler(writer)
+            csv.writer(handle).writerow(CSV_COLUMNS)
+            sampler = Sampler(handle)
             watch(process, output, options, executable, sampler, started)
     finally:
         if process.poll() is None:

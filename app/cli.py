@@ -47,6 +47,7 @@ from ppg_core.run_files import RunFiles, default_run_dir
 
 if TYPE_CHECKING:
     from app.rerun.viewer import RerunWebViewer
+    from ppg_core.records import EventKind
     from ppg_core.trainer import Trainer
 
 COMMANDS = ("train", "replay", "open", "demo", "grid", "eval", "report")
@@ -92,15 +93,10 @@ def announce_viewer(viewer: RerunWebViewer, serve: ServeOptions, ports: RerunPor
     announce(what, viewer.url, open_browser=serve.open, moved=moved)
 
 
-def live_view_lost(viewer: RerunWebViewer, trainer: Trainer, rrd_path: Path, reason: str) -> None:
-    """The live stream broke (called once, from the recorder's thread): one line, and an event."""
-    from ppg_core.vector_env import exit_description
-
-    ended = viewer.process.poll()
-    why = f"the rerun server (pid {viewer.process.pid}) {exit_description(ended)}" if ended is not None else reason
-    message = f"live view lost: {why}; training goes on and {rrd_path.name} keeps everything"
-    print(f"ppg-viz: {message}: watch it with ppg-viz replay {rrd_path}", file=sys.stderr, flush=True)
-    trainer.note("live_view_lost", message)
+def say_lost(trainer: Trainer, kind: EventKind, message: str) -> None:
+    """A part of the live view died under a run that goes on: one line, and an event."""
+    print(f"ppg-viz: {message}", file=sys.stderr, flush=True)
+    trainer.note(kind, message)
 
 
 @dataclass(frozen=True)
@@ -144,6 +140,9 @@ class TrainCommand:
         return run_dir
 
     def run(self) -> int:
+        from app.rerun.live import LiveView, quiet_rerun_logs
+
+        quiet_rerun_logs()  # before rerun's bindings load: they read RUST_LOG once
         from app.progress import TerminalProgress
         from app.rerun.recorder import PlaneBudget, RerunRecorder
         from app.robot import RobotRenderer
@@ -155,10 +154,11 @@ class TrainCommand:
         config, run_dir = self.config, self.check()
         servers: list[Server] = []
         viewer = start_viewer(self.serve, self.ports, hint=" (train without it: --no-viewer)") if self.viewer else None
-        if viewer is not None:
-            servers.append(viewer)
+        live = LiveView(viewer, run_dir / "run.rrd") if viewer is not None else None
+        if live is not None:
+            servers.append(live)
         budget = PlaneBudget(KeepSchedule(self.plane_first_epochs, self.plane_every), self.plane_max_points)
-        recorder = RerunRecorder(run_dir / "run.rrd", grpc_url=viewer.grpc_url if viewer else None, budget=budget)
+        recorder = RerunRecorder(run_dir / "run.rrd", live=live, budget=budget)
         control = Control()
         observers: list[Any] = [TerminalProgress()]
         room = None
@@ -172,13 +172,13 @@ class TrainCommand:
                 fail(str(error))
             servers.append(room)
             observers.append(room)
+        renderer = None
         if self.robot and config.robot_every > 0:
             sinks = [room.show_robot_clip] if room is not None else []
-            observers.append(
-                RobotRenderer(
-                    recorder.log_frame, every_epochs=config.robot_every, frames=config.robot_frames, pose_sinks=sinks
-                )
+            renderer = RobotRenderer(
+                recorder.log_frame, every_epochs=config.robot_every, frames=config.robot_frames, pose_sinks=sinks
             )
+            observers.append(renderer)
         observers.append(QueuedObserver(recorder))
         try:
             trainer = Trainer(
@@ -187,9 +187,11 @@ class TrainCommand:
         except ConfigError as error:
             stop_all(servers, EXIT_OK)
             fail(str(error))
-        if viewer is not None:
+        if viewer is not None and live is not None:
             announce_viewer(viewer, self.serve, self.ports, "live view")
-            recorder.on_live_lost = lambda reason: live_view_lost(viewer, trainer, run_dir / "run.rrd", reason)
+            live.say = trainer.note
+        if renderer is not None:
+            renderer.on_lost = lambda message: say_lost(trainer, "robot_view_lost", message)
         if room is not None:
             print(f"control room: {room.url}", flush=True)
         try:
@@ -204,9 +206,9 @@ class TrainCommand:
             stop_all(servers, EXIT_INTERRUPTED)
             return EXIT_INTERRUPTED
         keep_serving = self.serve.serve_secs is not None or sys.stdin.isatty()
-        if viewer is not None and result.status == "finished" and keep_serving and not recorder.live_lost:
-            print(f"training done; the view stays at {viewer.url} until Ctrl-C", flush=True)
-            serve_until_done(servers, self.serve.serve_secs, alive=lambda: viewer.process.poll() is None)
+        if live is not None and result.status == "finished" and keep_serving and not live.lost:
+            print(f"training done; the view stays at {live.viewer.url} until Ctrl-C", flush=True)
+            serve_until_done(servers, self.serve.serve_secs, alive=lambda: live.viewer.process.poll() is None)
         else:
             stop_all(servers, EXIT_OK)
         if result.status == "env_worker_died":

@@ -10,7 +10,8 @@ For an env without a probe it falls back to running the policy's mean action.
 
 The process runs at the lowest CPU priority, so on a busy machine it only uses time the
 trainer leaves idle, and a clip still in progress makes the next request be skipped rather
-than queued: rendering never stalls training.
+than queued: rendering never stalls training. A render process that dies (killed, or its
+renderer crashed) is reported once, through ``on_lost``; training goes on without clips.
 """
 
 from __future__ import annotations
@@ -149,8 +150,12 @@ class RobotRenderer(BaseObserver):
         width: int = 240,
         height: int = 180,
         pose_sinks: Sequence[PoseSink] = (),
+        on_lost: Callable[[str], None] | None = None,
     ) -> None:
         self.sink = sink
+        self.on_lost = on_lost
+        """Told once, with a sentence saying what happened, when the render process dies."""
+        self.lost = False
         self.pose_sinks = list(pose_sinks)
         self.clips_from_states = 0
         self.every_epochs = every_epochs
@@ -200,7 +205,10 @@ class RobotRenderer(BaseObserver):
             try:
                 item = self._frames.get(timeout=0.5)
             except queue.Empty:
-                if self._process is None or not self._process.is_alive():
+                if self._process is None:
+                    return
+                if not self._process.is_alive():
+                    self._report_lost(self._process)
                     return
                 continue
             except (EOFError, OSError):
@@ -219,8 +227,19 @@ class RobotRenderer(BaseObserver):
             self.sink(epoch, frame, png, update, env_steps)
             self.frames_logged += 1
 
+    def _report_lost(self, process: mp.process.BaseProcess) -> None:
+        from ppg_core.vector_env import exit_description
+
+        self.lost = True
+        self._busy.clear()
+        if self.on_lost is not None:
+            self.on_lost(
+                f"robot view lost: the render process (pid {process.pid}) {exit_description(process.exitcode)}; "
+                "training goes on without robot clips (run.rrd keeps the frames rendered so far)"
+            )
+
     def on_epoch(self, record: EpochRecord) -> None:
-        if record.epoch % self.every_epochs != 0 or self._requests is None:
+        if record.epoch % self.every_epochs != 0 or self._requests is None or self.lost:
             return
         if self._busy.is_set():
             self.clips_skipped += 1  # the last clip is still rendering: skip, never queue

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+
+import pytest
 
 FAST = [
     "--env",
@@ -28,6 +32,7 @@ FAST = [
     "--no-robot",
 ]
 HEADLESS = ["--no-viewer", "--no-control-room", "--no-robot", "--no-open"]
+LIVE_PORTS = ["--port", "23876", "--web-port", "23090"]
 
 
 def start_train(*args: str) -> subprocess.Popen[str]:
@@ -62,7 +67,9 @@ def wait_for_epochs(process: subprocess.Popen[str], run_dir: Path, epochs: int, 
 
 
 def events(run_dir: Path) -> list[dict[str, object]]:
-    return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    """The run's events (a run that had none has no events.jsonl)."""
+    path = run_dir / "events.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
 def test_killing_an_env_worker_stops_the_run_with_one_line_and_resume_continues(tmp_path: Path) -> None:
@@ -113,30 +120,209 @@ def test_killing_an_env_worker_stops_the_run_with_one_line_and_resume_continues(
     assert rows == list(range(epochs_done + 1))
 
 
-def test_killing_the_rerun_server_says_so_once_and_training_and_run_rrd_go_on(tmp_path: Path) -> None:
-    from app.rerun.rrd import check_rrd, read_run
-
-    run_dir = tmp_path / "run"
-    epochs = 60
-    process = start_train(
-        "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "0", "--port", "19876", "--web-port", "19090"
+def start_logged(folder: Path, *args: str, fast: list[str] = FAST) -> subprocess.Popen[str]:
+    """``ppg-viz train`` with its stdout and stderr in files of ``folder`` (read while it runs)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "train", *fast, *args],
+        stdout=(folder / "stdout.txt").open("w"),
+        stderr=(folder / "stderr.txt").open("w"),
+        text=True,
+        start_new_session=True,
     )
+
+
+def wait_until(condition: Callable[[], bool], what: str, process: subprocess.Popen[str], timeout_secs: float) -> None:
+    deadline = time.monotonic() + timeout_secs
+    while not condition():
+        assert process.poll() is None, f"ppg-viz exited with {process.returncode} before {what}"
+        assert time.monotonic() < deadline, f"no {what} in {timeout_secs} s"
+        time.sleep(0.1)
+
+
+def ports_of(server: int) -> tuple[int, int]:
+    """The gRPC and web ports a ``rerun --serve-web`` process was started on."""
+    words = command_line(server).split()
+    return int(words[words.index("--port") + 1]), int(words[words.index("--web-viewer-port") + 1])
+
+
+def our_lines(folder: Path) -> list[str]:
+    return [line for line in (folder / "stderr.txt").read_text().splitlines() if line.startswith("ppg-viz:")]
+
+
+def epochs_on_server(grpc_url: str, save_to: Path, last_epoch: int, timeout_secs: float = 60) -> set[int]:
+    """The epochs a rerun server holds, read by a real client of it (``rerun --save FILE URL``
+    saves what the server sends a newly connected viewer): waits until ``last_epoch`` came."""
+    from app.rerun.rrd import RrdError, read_run
+    from app.rerun.viewer import rerun_executable
+
+    client = subprocess.Popen(
+        [rerun_executable(), "--save", str(save_to), grpc_url],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    seen: set[int] = set()
     try:
-        wait_for_epochs(process, run_dir, 2)
-        (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
-        os.killpg(server, signal.SIGKILL)  # the console script and the native server under it
-        _, stderr = process.communicate(timeout=120)
+        deadline = time.monotonic() + timeout_secs
+        while last_epoch not in seen and time.monotonic() < deadline:
+            time.sleep(0.5)
+            try:
+                seen = set(read_run(save_to).scalar("epoch/stop_iteration")["epoch"].astype(int))
+            except (RrdError, KeyError):
+                continue
+    finally:
+        os.killpg(client.pid, signal.SIGKILL)
+        client.wait()
+    return seen
+
+
+def stop_serving(process: subprocess.Popen[str]) -> None:
+    """End a run that keeps serving its view (--serve-secs): SIGTERM, as Ctrl-C would."""
+    try:
+        os.kill(process.pid, signal.SIGTERM)
+        process.wait(timeout=60)
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)
-    assert process.returncode == 0, stderr
-    assert "Traceback" not in stderr
-    ours = [line for line in stderr.splitlines() if line.startswith("ppg-viz:")]
-    assert ours == [
-        f"ppg-viz: live view lost: the rerun server (pid {server}) killed by SIGKILL; training goes on and "
-        f"run.rrd keeps everything: watch it with ppg-viz replay {run_dir / 'run.rrd'}"
-    ], stderr
-    assert [event["kind"] for event in events(run_dir)].count("live_view_lost") == 1
+
+
+def assert_complete(run_dir: Path, epochs: int) -> None:
+    from app.rerun.rrd import check_rrd, read_run
+
     assert len((run_dir / "progress.csv").read_text().splitlines()) == epochs + 1
     assert not check_rrd(run_dir / "run.rrd").truncated
-    assert read_run(run_dir / "run.rrd").scalar("epoch/return/mean")["epoch"].max() == epochs - 1
+    assert set(read_run(run_dir / "run.rrd").scalar("epoch/stop_iteration")["epoch"]) == set(range(epochs))
+
+
+def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_training_goes_on(
+    tmp_path: Path,
+) -> None:
+    run_dir, epochs = tmp_path / "run", 12
+    process = start_logged(tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *LIVE_PORTS)
+    try:
+        wait_for_epochs(process, run_dir, 2)
+        (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
+        ports = ports_of(server)
+        os.killpg(server, signal.SIGKILL)  # the console script and the native server under it
+        wait_until(lambda: "training done" in (tmp_path / "stdout.txt").read_text(), "end of training", process, 120)
+        (restarted,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
+        assert restarted != server and ports_of(restarted) == ports
+        seen = epochs_on_server(f"rerun+http://127.0.0.1:{ports[0]}/proxy", tmp_path / "client.rrd", epochs - 1)
+    finally:
+        stop_serving(process)
+    assert process.returncode == 0, (tmp_path / "stderr.txt").read_text()
+    stderr = (tmp_path / "stderr.txt").read_text()
+    assert "Traceback" not in stderr and "ERROR" not in stderr, stderr
+    assert our_lines(tmp_path) == [
+        f"ppg-viz: live view lost: the rerun server (pid {server}) killed by SIGKILL; restarted it with the run so "
+        f"far: reload http://127.0.0.1:{ports[1]}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{ports[0]}%2Fproxy"
+    ], stderr
+    assert [event["kind"] for event in events(run_dir)].count("live_view_lost") == 1
+    assert seen == set(range(epochs)), "the restarted server shows the run before the kill (from run.rrd) and after"
+    assert_complete(run_dir, epochs)
+
+
+@pytest.mark.slow
+def test_a_trainer_stalled_30_s_re_connects_its_live_stream_by_itself_and_says_so_once(tmp_path: Path) -> None:
+    run_dir, epochs = tmp_path / "run", 12
+    process = start_logged(tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *LIVE_PORTS)
+    try:
+        wait_for_epochs(process, run_dir, 2)
+        os.kill(process.pid, signal.SIGSTOP)  # a laptop suspended mid-run; the rerun server goes on
+        time.sleep(30)  # the stall itself: rerun's server drops the quiet stream after about 20-30 s
+        os.kill(process.pid, signal.SIGCONT)
+        wait_until(lambda: "training done" in (tmp_path / "stdout.txt").read_text(), "end of training", process, 120)
+        (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
+        grpc_port, _ = ports_of(server)
+        seen = epochs_on_server(f"rerun+http://127.0.0.1:{grpc_port}/proxy", tmp_path / "client.rrd", epochs - 1)
+    finally:
+        os.kill(process.pid, signal.SIGCONT)
+        stop_serving(process)
+    stderr = (tmp_path / "stderr.txt").read_text()
+    assert process.returncode == 0, stderr
+    assert "Traceback" not in stderr and "ERROR" not in stderr, stderr
+    (line,) = our_lines(tmp_path)
+    assert line.startswith("ppg-viz: live view re-connected: the stream to the rerun server (pid "), line
+    (back,) = [event for event in events(run_dir) if event["kind"] == "live_view_back"]
+    assert "live_view_lost" not in [event["kind"] for event in events(run_dir)]
+    recovered_at = int(str(back["epoch"]))
+    assert 0 in seen and set(range(recovered_at, epochs)) <= seen, (recovered_at, sorted(seen))
+    assert_complete(run_dir, epochs)
+
+
+def niceness(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])  # field 19 of proc(5)
+
+
+def test_killing_the_robot_render_process_says_so_once_and_training_and_run_rrd_go_on(tmp_path: Path) -> None:
+    run_dir, epochs = tmp_path / "run", 10
+    with_robot = [arg for arg in FAST if arg != "--no-robot"]
+    process = start_logged(
+        tmp_path,
+        *("--epochs", str(epochs), "--out", str(run_dir), "--no-viewer", "--robot-every", "1", "--robot-frames", "5"),
+        fast=with_robot,
+    )
+    try:
+        wait_for_epochs(process, run_dir, 2)
+        niced = lambda: [pid for pid in children(process.pid) if niceness(pid) == 19]  # noqa: E731
+        wait_until(lambda: bool(niced()), "render process at the lowest priority", process, 60)
+        (renderer,) = niced()
+        os.kill(renderer, signal.SIGKILL)
+        process.wait(timeout=120)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    stderr = (tmp_path / "stderr.txt").read_text()
+    assert process.returncode == 0, stderr
+    assert "Traceback" not in stderr, stderr
+    assert our_lines(tmp_path) == [
+        f"ppg-viz: robot view lost: the render process (pid {renderer}) killed by SIGKILL; training goes on "
+        "without robot clips (run.rrd keeps the frames rendered so far)"
+    ], stderr
+    assert [event["kind"] for event in events(run_dir)].count("robot_view_lost") == 1
+    assert_complete(run_dir, epochs)
+
+
+@pytest.mark.skipif(
+    shutil.which("chromium") is None, reason="Debian's chromium is not installed (make test installs it)"
+)
+def test_closing_every_browser_tab_leaves_training_running(tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    from tests.test_browser import CHROMIUM_FLAGS
+
+    run_dir = tmp_path / "run"
+    with_room = [arg for arg in FAST if arg != "--no-control-room"]
+    process = start_logged(tmp_path, "--epochs", "1000", "--out", str(run_dir), *LIVE_PORTS, fast=with_room)
+    stdout = tmp_path / "stdout.txt"
+    try:
+        wait_until(lambda: "control room: " in stdout.read_text(), "the control room's address", process, 90)
+        urls = {
+            line.split(": ", 1)[0]: line.split(": ", 1)[1]
+            for line in stdout.read_text().splitlines()
+            if line.startswith(("live view: ", "control room: "))
+        }
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
+            pages = [browser.new_page() for _ in urls]
+            for page, url in zip(pages, urls.values(), strict=True):
+                page.goto(url)
+            for page in pages:
+                page.wait_for_selector("canvas", timeout=60_000)  # rerun's viewer and viser's scene both draw in one
+            epochs_open = len((run_dir / "progress.csv").read_text().splitlines())
+            wait_for_epochs(process, run_dir, epochs_open + 1)  # the pages receive while training goes on
+            for page in pages:
+                page.close()
+            browser.close()
+        epochs_closed = len((run_dir / "progress.csv").read_text().splitlines())
+        wait_for_epochs(process, run_dir, epochs_closed + 3, timeout_secs=60)
+        os.kill(process.pid, signal.SIGTERM)  # Ctrl-C: the run stops with its checkpoint
+        process.wait(timeout=60)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    stderr = (tmp_path / "stderr.txt").read_text()
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr and "ERROR" not in stderr, stderr
+    assert our_lines(tmp_path) == [], stderr
+    assert not {"live_view_lost", "live_view_back"} & {str(event["kind"]) for event in events(run_dir)}

@@ -5,6 +5,11 @@ runs behind a :class:`ppg_core.records.QueuedObserver`, batches snapshots and se
 columns (a few calls per batch instead of a few per scalar), and flushes the file every
 epoch, so a run killed with SIGKILL leaves a file that replays up to its last epoch.
 
+The file and the live view are two recording streams with the same recording id: the live
+one (a gRPC stream to rerun's server) can break, and is then re-created (:mod:`app.rerun.live`
+says when and where) with the run's fixed parts sent again, while the file's stream never
+depends on it.
+
 The plane's fixed parts (axes, clip lines, shading) are drawn by :mod:`app.rerun.plane`,
 the layout by :mod:`app.rerun.blueprint`; this module sends the data.
 """
@@ -14,9 +19,9 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import rerun as rr
@@ -52,6 +57,20 @@ SCALAR_PATHS = (
     "counts/clip_upper",
     "counts/clip_lower",
 )
+
+
+LIVE_FLUSH_SECS = 10.0
+"""How long an epoch's flush waits for the live stream: longer means the server stopped taking
+data, and the stream is treated as broken (the file's flush always waits)."""
+
+
+class LiveLink(Protocol):
+    """Where the live stream goes, and what to do when it breaks (:class:`app.rerun.live.LiveView`)."""
+
+    @property
+    def grpc_url(self) -> str: ...
+    def recover(self, reason: str) -> str | None: ...
+    def confirm(self) -> None: ...
 
 
 DEFAULT_PLANE_EPOCHS = KeepSchedule(first_epochs=3, every_epochs=50)
@@ -95,15 +114,15 @@ class RerunRecorder(BaseObserver):
         rrd_path: Path,
         *,
         grpc_url: str | None = None,
+        live: LiveLink | None = None,
         budget: PlaneBudget | None = None,
         points_batch_secs: float = 0.5,
         scalars_batch_secs: float = 5.0,
-        on_live_lost: Callable[[str], None] | None = None,
     ) -> None:
         self.rrd_path = rrd_path
-        self.grpc_url = grpc_url
-        self.on_live_lost = on_live_lost
-        """Told once, with rerun's reason, when the live stream to ``grpc_url`` breaks (the file goes on)."""
+        self.live = live
+        """Asked where to stream when the live stream breaks; without it a break ends the live view."""
+        self.grpc_url = grpc_url if grpc_url is not None or live is None else live.grpc_url
         self.live_lost = False
         self.budget = budget if budget is not None else PlaneBudget()
         # Each send is a chunk per entity with its own schema: batching the 17 scalar paths
@@ -112,6 +131,12 @@ class RerunRecorder(BaseObserver):
         self.points_batch_secs = points_batch_secs
         self.scalars_batch_secs = scalars_batch_secs
         self.recording: rr.RecordingStream | None = None
+        """The file's stream."""
+        self.live_recording: rr.RecordingStream | None = None
+        """The live view's stream, while there is one."""
+        self._info: RunInfo | None = None
+        self._live_sent = False
+        """Whether the live stream delivered an epoch since it was (re-)opened."""
         self.file_path = rrd_path
         """The file this run writes: ``rrd_path``, or ``run.partN.rrd`` when resuming."""
         self._pending: list[IterationRecord] = []
@@ -122,25 +147,32 @@ class RerunRecorder(BaseObserver):
         self._rule: ClipRule = PPG_CLIP
         self._last_update = 0
         self._last_env_steps = 0
-        self._episode_columns_epoch = -1
+        self._last_epoch = 0
+        self._episode_columns_epoch: dict[int, int] = {}
+        """The last epoch whose per-point facts each stream (by id) was sent."""
 
     # ---- set-up ----------------------------------------------------------------------------
 
     def on_run_start(self, info: RunInfo) -> None:
         self._rule = algorithm(info.algo).clip_rule
-        recording = rr.RecordingStream(APPLICATION_ID, recording_id=Path(info.run_dir).name)
-        sinks: list[rr.FileSink | rr.GrpcSink] = []
+        self._info = info
+        self._settings = info.settings
         self.file_path = self.rrd_path
         if info.start_epoch > 0 and self.rrd_path.exists():  # a resumed run continues in a file of its own
             part = 2
             while (candidate := self.rrd_path.with_name(f"{self.rrd_path.stem}.part{part}.rrd")).exists():
                 part += 1
             self.file_path = candidate
-        sinks.append(rr.FileSink(str(self.file_path)))
+        self.recording = self._open(rr.FileSink(str(self.file_path)))
         if self.grpc_url is not None:
-            sinks.append(rr.GrpcSink(self.grpc_url))
-        recording.set_sinks(*sinks, default_blueprint=blueprint())
-        self.recording = recording
+            self.live_recording = self._open(rr.GrpcSink(self.grpc_url))
+
+    def _open(self, sink: rr.FileSink | rr.GrpcSink) -> rr.RecordingStream:
+        """A stream of this run's recording to ``sink``, with the run's fixed parts sent."""
+        info = self._info
+        assert info is not None
+        recording = rr.RecordingStream(APPLICATION_ID, recording_id=Path(info.run_dir).name)
+        recording.set_sinks(sink, default_blueprint=blueprint())
         recording.send_recording_name(f"{info.algo} {info.env_id} seed {info.config.get('seed')}")
         recording.log(
             "run/config", rr.TextDocument(config_markdown(info), media_type=rr.MediaType.MARKDOWN), static=True
@@ -159,12 +191,14 @@ class RerunRecorder(BaseObserver):
                 rr.SeriesLines(names=[f"return {name}"], widths=[2.0 if name == "mean" else 1.0]),
                 static=True,
             )
-        self._set_time(recording, update=0, epoch=info.start_epoch, iteration=0, env_steps=0)
-        self._log_clip(recording, info.settings)
+        epoch = max(info.start_epoch, self._last_epoch)
+        self._set_time(recording, update=self._last_update, epoch=epoch, iteration=0, env_steps=self._last_env_steps)
+        assert self._settings is not None
+        log_clip(recording, PlaneLines.of_settings(self._rule, self._settings))
+        return recording
 
-    def _log_clip(self, recording: rr.RecordingStream, settings: Settings) -> None:
-        self._settings = settings
-        log_clip(recording, PlaneLines.of_settings(self._rule, settings))
+    def _streams(self) -> list[rr.RecordingStream]:
+        return [stream for stream in (self.recording, self.live_recording) if stream is not None]
 
     @staticmethod
     def _set_time(recording: rr.RecordingStream, *, update: int, epoch: int, iteration: int, env_steps: int) -> None:
@@ -179,14 +213,17 @@ class RerunRecorder(BaseObserver):
         if self.recording is None:
             return
         if record.settings != self._settings:  # new bounds apply from an epoch's first snapshot
-            self._set_time(
-                self.recording,
-                update=record.update,
-                epoch=record.epoch,
-                iteration=record.iteration,
-                env_steps=record.env_steps,
-            )
-            self._log_clip(self.recording, record.settings)
+            self._settings = record.settings
+            lines = PlaneLines.of_settings(self._rule, record.settings)
+            for stream in self._streams():
+                self._set_time(
+                    stream,
+                    update=record.update,
+                    epoch=record.epoch,
+                    iteration=record.iteration,
+                    env_steps=record.env_steps,
+                )
+                log_clip(stream, lines)
         now = time.monotonic()
         if not self._pending:
             self._pending_since = now
@@ -206,14 +243,13 @@ class RerunRecorder(BaseObserver):
 
     def _flush_points(self) -> None:
         records, self._pending_points = self._pending_points, []
-        if records and self.recording is not None:
-            self._log_points(self.recording, records)
+        for stream in self._streams() if records else []:
+            self._log_points(stream, records)
 
     def _flush_scalars(self) -> None:
         records, self._pending = self._pending, []
         if not records or self.recording is None:
             return
-        recording = self.recording
         last = records[-1]
         self._last_update, self._last_env_steps = last.update, last.env_steps
         times = time_columns(records)
@@ -231,8 +267,9 @@ class RerunRecorder(BaseObserver):
                 columns[path].append(float(value))
         # The early-stop target, drawn as a line beside the KL estimators (NaN: no early stop).
         columns["kl/target"] = [math.nan if r.settings.target_kl is None else r.settings.target_kl for r in records]
-        for path, column in columns.items():
-            recording.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=column))
+        for stream in self._streams():
+            for path, column in columns.items():
+                stream.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=column))
 
     def _subsample(self, count: int) -> np.ndarray | None:
         limit = self.budget.max_points
@@ -265,9 +302,9 @@ class RerunRecorder(BaseObserver):
             ratio=np.concatenate(ratios).astype(np.float32),
         ).partition(lengths)
         recording.send_columns("plane/points", indexes=times, columns=[*points, *radii, *facts])
-        if batch.epoch != self._episode_columns_epoch:
-            # Per-point facts of the roll-out, once per kept epoch (the same for all its snapshots).
-            self._episode_columns_epoch = batch.epoch
+        if self._episode_columns_epoch.get(id(recording)) != batch.epoch:
+            # Per-point facts of the roll-out, once per kept epoch and stream (the same for all its snapshots).
+            self._episode_columns_epoch[id(recording)] = batch.epoch
             first = records[0]
             self._set_time(
                 recording, update=first.update, epoch=first.epoch, iteration=first.iteration, env_steps=first.env_steps
@@ -288,37 +325,50 @@ class RerunRecorder(BaseObserver):
         self._flush_snapshots()
         if self.recording is None:
             return
-        recording = self.recording
-        self._set_time(recording, update=self._last_update, epoch=record.epoch, iteration=0, env_steps=record.env_steps)
+        self._last_epoch = record.epoch
         returns = record.episode_returns
+        values = {
+            "stop_iteration": record.stop_iteration,
+            "value_loss": record.value_loss_after,
+            "explained_variance": record.explained_variance,
+            "policy_std": record.policy_std,
+            "steps_per_second": record.steps_per_second,
+        }
         if returns.size:
-            recording.log("epoch/return/mean", rr.Scalars([float(returns.mean())]))
-            recording.log("epoch/return/min", rr.Scalars([float(returns.min())]))
-            recording.log("epoch/return/max", rr.Scalars([float(returns.max())]))
-            recording.log("epoch/length", rr.Scalars([float(record.episode_lengths.mean())]))
-        for name, value in (
-            ("stop_iteration", record.stop_iteration),
-            ("value_loss", record.value_loss_after),
-            ("explained_variance", record.explained_variance),
-            ("policy_std", record.policy_std),
-            ("steps_per_second", record.steps_per_second),
-        ):
-            recording.log(f"epoch/{name}", rr.Scalars([float(value)]))
-        self._flush(recording)  # the file holds every finished epoch, whatever happens next
+            values |= {"return/mean": returns.mean(), "return/min": returns.min(), "return/max": returns.max()}
+            values["length"] = record.episode_lengths.mean()
+        for stream in self._streams():
+            self._set_time(
+                stream, update=self._last_update, epoch=record.epoch, iteration=0, env_steps=record.env_steps
+            )
+            for name, value in values.items():
+                stream.log(f"epoch/{name}", rr.Scalars([float(value)]))
+        self.recording.flush()  # the file holds every finished epoch, whatever happens next
+        self._flush_live()
 
-    def _flush(self, recording: rr.RecordingStream) -> None:
-        """Flush every sink. A live stream that broke (the rerun server was killed, or went
-        away) makes rerun raise here at every flush after, though the file sink is flushed
-        all the same: say so once, and go on writing the file."""
+    def _flush_live(self) -> None:
+        """Flush the live stream. One that broke (the rerun server died, or dropped the
+        connection of a trainer that stalled) raises here: ask the live link where to stream
+        now and open a new stream there, or stop streaming live (the file goes on)."""
+        if self.live_recording is None:
+            return
         try:
-            recording.flush()
-        except RuntimeError as error:
-            if "gRPC" not in str(error):  # rerun's flush raises RuntimeError for every sink's failure
-                raise
-            if not self.live_lost:
+            self.live_recording.flush(timeout_sec=LIVE_FLUSH_SECS)
+        except RuntimeError as error:  # rerun's flush raises RuntimeError for a sink's failure
+            broken, self.live_recording = self.live_recording, None
+            broken.disconnect()
+            url = self.live.recover(str(error)) if self.live is not None else None
+            if url is None:
                 self.live_lost = True
-                if self.on_live_lost is not None:
-                    self.on_live_lost(str(error))
+                return
+            self.grpc_url = url
+            self.live_recording = self._open(rr.GrpcSink(url))
+            self._episode_columns_epoch.pop(id(self.live_recording), None)
+            self._live_sent = False
+            return
+        if not self._live_sent and self.live is not None:
+            self._live_sent = True
+            self.live.confirm()
 
     def on_event(self, record: EventRecord) -> None:
         if self.recording is None:
@@ -328,27 +378,32 @@ class RerunRecorder(BaseObserver):
             "nan_guard": rr.TextLogLevel.ERROR,
             "dropped_frames": rr.TextLogLevel.WARN,
             "live_view_lost": rr.TextLogLevel.WARN,
+            "live_view_back": rr.TextLogLevel.WARN,
+            "robot_view_lost": rr.TextLogLevel.WARN,
             "control": rr.TextLogLevel.WARN,
         }.get(record.kind, rr.TextLogLevel.INFO)
-        self.recording.set_time("update", sequence=record.update)
-        self.recording.set_time("epoch", sequence=record.epoch)
-        self.recording.set_time("iteration", sequence=record.iteration)
-        self.recording.log(
-            "run/events", rr.TextLog(f"[{record.kind}] epoch {record.epoch}: {record.message}", level=level)
-        )
+        text = rr.TextLog(f"[{record.kind}] epoch {record.epoch}: {record.message}", level=level)
+        for stream in self._streams():
+            stream.set_time("update", sequence=record.update)
+            stream.set_time("epoch", sequence=record.epoch)
+            stream.set_time("iteration", sequence=record.iteration)
+            stream.log("run/events", text)
 
     def log_frame(self, epoch: int, frame: int, png: bytes, update: int, env_steps: int) -> None:
         """One rendered robot frame (called from the robot renderer's thread)."""
-        if self.recording is None:
-            return
-        self._set_time(self.recording, update=update, epoch=epoch, iteration=0, env_steps=env_steps)
-        self.recording.set_time("frame", sequence=frame)
-        self.recording.log("robot/camera", rr.EncodedImage(contents=png, media_type="image/png"))
+        image = rr.EncodedImage(contents=png, media_type="image/png")
+        for stream in self._streams():
+            self._set_time(stream, update=update, epoch=epoch, iteration=0, env_steps=env_steps)
+            stream.set_time("frame", sequence=frame)
+            stream.log("robot/camera", image)
 
     def on_run_end(self) -> None:
         self._flush_snapshots()
         if self.recording is not None:
-            self._flush(self.recording)
+            self._flush_live()
+            if self.live_recording is not None:
+                self.live_recording.disconnect()
+            self.recording.flush()
             self.recording.disconnect()
             self.recording = None
             # Few, large chunks: the viewer's load time follows the chunk count (app/rerun/compact.py).
@@ -358,4 +413,4 @@ class RerunRecorder(BaseObserver):
                 print(f"warning: {error}; {self.file_path} stays as written (whole, slower to replay)", file=sys.stderr)
 
 
-__all__ = ["SCHEMA_VERSION", "PlaneBudget", "RerunRecorder"]
+__all__ = ["SCHEMA_VERSION", "LiveLink", "PlaneBudget", "RerunRecorder"]

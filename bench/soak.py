@@ -12,18 +12,19 @@ its env workers and the robot render process (multiprocessing "spawn" children, 
 by the render process's lowest CPU priority, nice 19), the rerun server (the ``rerun``
 console script and the native server under it). Chromium's processes are the browser's,
 not ppg-viz's: their total is reported on its own line, and each sample sets their threads
-to the lowest priority (as root, Chromium raises its renderer above the trainer's). A last sample is taken when the
-final epoch's line appears, while the env workers still run.
+to the lowest priority (run as root, Chromium raises its renderer above the trainer). A
+last sample is taken when the final epoch's line appears, while the env workers still run.
 
-The samples go to a CSV (one row per process per sample; written as they come, and again at the
-end with each process's final name: the render process lowers its priority only once it runs). The summary gives each
-process's RSS at 10% of the run (the first sample at or past 10% of the env steps) and at
-100% (its last sample, normally the final epoch's) and the growth, and checks the targets
-of docs/benchmarks.md: the trainer and each env worker grow by at most ``--max-growth-percent``;
-the rerun server never exceeds the ``--server-memory-limit`` ppg-viz gave it (read from the
-server's own command line). Exit code 0: every target met; 1: a target missed or the run
-failed; 2: bad input. See docs/benchmarks.md for the figures. About 410 lines: the process
-tree walk, the sampler, the browser and the summary serve this benchmark only.
+The samples go to a CSV, one row per process per sample, written as they come and again at
+the end with each process's final name (the render process lowers its priority only once
+it runs). The summary gives each process's RSS at 10% of the run (the first sample at or
+past 10% of the env steps) and at 100% (its last sample, normally the final epoch's) and
+the growth, and checks the targets: the trainer and each env worker grow by at most
+``--max-growth-percent``; the rerun server never exceeds the ``--server-memory-limit``
+ppg-viz gave it (read from the server's own command line). Exit code 0: every target met;
+1: a target missed or the run failed; 2: bad input. See docs/benchmarks.md for the
+figures. About 410 lines: the process tree walk, the sampler, the browser and the summary
+serve this benchmark only.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -101,11 +103,11 @@ class TrainOutput:
     lines: list[str] = field(default_factory=list)
 
 
-def read_train_output(stream: object, output: TrainOutput, log_path: Path) -> None:
+def read_train_output(stream: Iterable[str], output: TrainOutput, log_path: Path) -> None:
     """Keep the train command's output (in ``log_path`` too) and parse what the soak needs from it."""
     epoch_line = re.compile(r"^epoch\s+(\d+)/(\d+)\s+steps\s+([\d,]+).*?(\d+) steps/s")
     with log_path.open("w") as log:
-        for line in stream:  # type: ignore[attr-defined]
+        for line in stream:
             log.write(line)
             log.flush()
             output.lines.append(line.rstrip())

@@ -298,10 +298,11 @@ def wait_for_urls(output: TrainOutput, process: subprocess.Popen[str], timeout_s
     deadline = time.monotonic() + timeout_secs
     while len(output.urls) < 2:
         if process.poll() is not None:
+            time.sleep(0.5)  # let the reader take the last lines
             tail = " | ".join(output.lines[-3:])
-            raise SystemExit(
-                f"soak: ppg-viz train exited (code {process.returncode}) before printing both URLs: {tail}"
-            )
+            print(f"soak: ppg-viz train exited (code {process.returncode}) before printing both URLs: {tail}",
+                  file=sys.stderr)  # fmt: skip
+            raise SystemExit(2 if process.returncode == 2 else 1)  # 2: it refused our flags
         if time.monotonic() > deadline:
             raise SystemExit(f"soak: ppg-viz train printed no live view and control room URL in {timeout_secs:.0f} s")
         time.sleep(0.2)

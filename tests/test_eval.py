@@ -52,3 +52,11 @@ def test_eval_command_records_frames_and_refuses_a_folder_without_checkpoint(
     assert evaluate(EvalCommand(run_dirs=(run_dir, empty))) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "no checkpoints/last.pt" in lines[0]
+    before = (run_dir / "eval.json").read_text()
+    for folder, says in ((tmp_path / "missing", "no such folder"), (tmp_path / "a_file", "a file, not a run folder")):
+        if says.startswith("a file"):
+            folder.write_text("x")
+        assert evaluate(EvalCommand(run_dirs=(run_dir, folder))) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and f"eval {folder}: {says}" in lines[0]
+    assert (run_dir / "eval.json").read_text() == before  # nothing started, nothing overwritten

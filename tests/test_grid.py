@@ -61,21 +61,49 @@ def test_tiny_grid_on_local_ray_then_skips_finished_runs(tmp_path: Path) -> None
     assert {p: p.stat().st_mtime_ns for p in out.glob("runs/*/*/s*/progress.csv")} == before
 
 
+def task_pid(run_dir: Path) -> int | None:
+    """The process id the run's task wrote into its marker (app.experiments.grid.TASK_MARKER)."""
+    from app.experiments.grid import TASK_MARKER
+
+    lines = (run_dir / TASK_MARKER).read_text().split() if (run_dir / TASK_MARKER).is_file() else []
+    return int(lines[1]) if len(lines) == 2 else None
+
+
+def is_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}").is_dir() and "zombie" not in Path(f"/proc/{pid}/status").read_text()
+
+
+def wait_for(condition, what: str, timeout: float, process: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert process is None or process.poll() is None, f"the grid ended before {what}"
+        assert time.monotonic() < deadline, f"no {what} within {timeout:.0f} s"
+        time.sleep(0.5)
+
+
 @pytest.mark.slow
-def test_interrupted_grid_resumes_only_the_missing_runs(tmp_path: Path) -> None:
-    """SIGINT mid-way: exit 130, every run keeps its last epoch; the same command finishes only what is missing."""
+@pytest.mark.parametrize("signal_number", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
+def test_interrupted_grid_resumes_only_the_missing_runs(tmp_path: Path, signal_number: int) -> None:
+    """SIGINT (exit 130) or SIGKILL mid-way: no run's process outlives the grid, every run keeps its
+    last epoch, and the same command finishes only what is missing, each cut run from its checkpoint."""
     out = tmp_path / "grid"
     process = subprocess.Popen(grid_args(out, epochs=12), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 240
-    while not any(epochs_of(p.parent) >= 2 for p in out.glob("runs/*/*/s*/progress.csv") if p.is_file()):
-        assert process.poll() is None and time.monotonic() < deadline
-        time.sleep(0.5)
-    process.send_signal(signal.SIGINT)
+    progress_files = lambda: [p for p in out.glob("runs/*/*/s*/progress.csv") if p.is_file()]  # noqa: E731
+    wait_for(lambda: any(epochs_of(p.parent) >= 2 for p in progress_files()), "run with 2 epochs", 240, process)
+    pids = [pid for p in progress_files() if (pid := task_pid(p.parent)) is not None]
+    process.send_signal(signal_number)
     _, stderr = process.communicate(timeout=120)
-    assert process.returncode == 130, stderr
+    assert process.returncode == (130 if signal_number == signal.SIGINT else -signal.SIGKILL), stderr
+    wait_for(lambda: not any(is_alive(pid) for pid in pids), "end of every run's process", 60)
     states = {entry["state"] for entry in manifest(out)["runs"].values()}
-    assert states <= {"done", "queued"} and "queued" in states
-    cut = {p.parent: epochs_of(p.parent) for p in out.glob("runs/*/*/s*/progress.csv")}
+    assert states <= {"done", "queued", "running"} and states != {"done"}
+    if signal_number == signal.SIGINT:
+        assert "running" not in states  # the driver marked its cancelled runs
+    cut = {p.parent: epochs_of(p.parent) for p in progress_files()}
     assert any(0 < epochs < 12 for epochs in cut.values())
     done_before = {n for n, e in manifest(out)["runs"].items() if e["state"] == "done"}
     resumed = subprocess.run(grid_args(out, epochs=12), capture_output=True, text=True, timeout=600)
@@ -86,6 +114,81 @@ def test_interrupted_grid_resumes_only_the_missing_runs(tmp_path: Path) -> None:
         if epochs > 0 and run_dir.relative_to(out / "runs").as_posix() not in done_before:
             resumed_at = re.findall(r"resumed at epoch (\d+)", (run_dir / "events.jsonl").read_text())
             assert resumed_at and int(resumed_at[0]) >= epochs  # from its checkpoint, nothing redone
+
+
+def test_a_run_that_fails_twice_is_reported_and_left_out_of_the_report(tmp_path: Path) -> None:
+    """A real failure: seed 2's run folder path is taken by a file, so its task cannot make the folder."""
+    from app.experiments.commands import ReportCommand, grid_spec, report
+    from app.experiments.manifest import Manifest
+
+    out = tmp_path / "grid"
+    out.mkdir()
+    flags = RunFlags(steps_per_epoch=200, num_envs=1, epochs=1)
+    Manifest.new(grid_spec(GridCommand(out=out, envs=(ENV,), algos=("vpg",), seeds=("1-2",), train=flags))).save(out)
+    blocked = out / "runs" / ENV / "vpg" / "s2"
+    blocked.parent.mkdir(parents=True)
+    blocked.write_text("not a folder")
+    args = [
+        PPG_VIZ,
+        "grid",
+        "--out",
+        str(out),
+        "--envs",
+        ENV,
+        "--algos",
+        "vpg",
+        "--seeds",
+        "1-2",
+        *TINY,
+        "--epochs",
+        "1",
+    ]
+    result = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1, result.stderr
+    log = (out / "grid.log").read_text()
+    assert re.search(rf"retry   {ENV}/vpg/s2 \(attempt 2 of 2\) after: NotADirectoryError", log), log
+    assert re.search(rf"failed  {ENV}/vpg/s2 after 2 attempts: NotADirectoryError", log), log
+    assert f"done    {ENV}/vpg/s1" in log
+    runs = manifest(out)["runs"]
+    assert runs[f"{ENV}/vpg/s1"]["state"] == "done" and runs[f"{ENV}/vpg/s2"]["state"] == "failed"
+    assert "NotADirectoryError" in runs[f"{ENV}/vpg/s2"]["error"]
+    assert f"failed: {ENV}/vpg/s2: NotADirectoryError" in result.stderr and "1 done, 1 failed" in result.stdout
+    assert report(ReportCommand(grid_dir=out)) == 0
+    text = (out / "report" / "report.md").read_text()
+    assert f"- {ENV}/vpg/s2: failed (NotADirectoryError" in text and "left out of the table and the figures" in text
+
+
+@pytest.mark.slow
+def test_a_run_whose_process_dies_is_retried_once_from_its_checkpoint(tmp_path: Path) -> None:
+    """SIGKILL of one run's own process (the Ray worker): the grid logs a retry, the run resumes from last.pt."""
+    out = tmp_path / "grid"
+    args = [
+        PPG_VIZ,
+        "grid",
+        "--out",
+        str(out),
+        "--envs",
+        ENV,
+        "--algos",
+        "vpg",
+        "--seeds",
+        "1",
+        *TINY,
+        "--epochs",
+        "12",
+    ]
+    process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run_dir = out / "runs" / ENV / "vpg" / "s1"
+    wait_for(lambda: (run_dir / "progress.csv").is_file() and epochs_of(run_dir) >= 2, "second epoch", 240, process)
+    pid = task_pid(run_dir)
+    assert pid is not None
+    os.kill(pid, signal.SIGKILL)
+    _, stderr = process.communicate(timeout=300)
+    assert process.returncode == 0, stderr
+    log = (out / "grid.log").read_text()
+    assert re.search(rf"retry   {ENV}/vpg/s1 \(attempt 2 of 2\) after: \w+", log) and f"done    {ENV}/vpg/s1" in log
+    assert task_pid(run_dir) != pid and epochs_of(run_dir) == 12
+    assert re.findall(r"resumed at epoch (\d+)", (run_dir / "events.jsonl").read_text())
 
 
 def free_port() -> int:
@@ -136,6 +239,36 @@ def test_bad_input_is_one_line_exit_2_and_nothing_started(tmp_path: Path, capsys
     assert "malformed" in bad(tmp_path, capsys, seeds=("1-x",))
     assert "empty" in bad(tmp_path, capsys, seeds=())
     assert "no Ray head answers" in bad(tmp_path, capsys, address=f"127.0.0.1:{free_port()}")
+    assert not (tmp_path / "g").exists()
+
+
+def test_an_address_that_accepts_connections_but_is_not_ray(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A listener that accepts and never answers (what a proxy or another server looks like to a
+    TCP probe): refused once the deadline passes, here shortened from 30 s to 3 s."""
+    import threading
+
+    import app.experiments.grid as grid_module
+
+    monkeypatch.setattr(grid_module, "ADDRESS_TIMEOUT_SECS", 3.0)
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(8)
+        accepted: list[socket.socket] = []
+
+        def accept_and_hold() -> None:
+            try:
+                while True:
+                    accepted.append(listener.accept()[0])
+            except OSError:  # the listener closed at the end of the test
+                pass
+
+        threading.Thread(target=accept_and_hold, daemon=True).start()
+        started = time.monotonic()
+        line = bad(tmp_path, capsys, address=f"127.0.0.1:{listener.getsockname()[1]}")
+    assert "no Ray head answers" in line and "no Ray answer within 3 s" in line
+    assert time.monotonic() - started < 15 and accepted
     assert not (tmp_path / "g").exists()
 
 

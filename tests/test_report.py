@@ -73,3 +73,7 @@ def test_report_on_a_folder_that_is_not_a_grid(tmp_path: Path, capsys: pytest.Ca
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "not a grid folder" in lines[0]
     assert not (tmp_path / "report").exists()
+    assert report(ReportCommand(grid_dir=tmp_path / "missing")) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "no such folder" in lines[0]
+    assert not (tmp_path / "missing").exists()

@@ -128,18 +128,18 @@ def grid(command: GridCommand) -> int:
     """``ppg-viz grid``: see :class:`GridCommand` and :mod:`app.experiments.grid`."""
     import ray
 
-    from app.experiments.grid import ProgressPrinter, check_address, check_shared_storage, run_grid
+    from app.experiments.grid import ProgressPrinter, check_address, check_shared_storage, connect_ray, run_grid
 
     try:
         spec = grid_spec(command)
         manifest = _existing_manifest(command.out, spec)
         if command.address is not None:
             check_address(command.address)
+        connect_ray(command.address)
     except GridInputError as error:
         return _bad_input("grid", error)
     created = not command.out.exists()
     command.out.mkdir(parents=True, exist_ok=True)
-    ray.init(address=command.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         if command.address is not None:
             try:
@@ -225,7 +225,7 @@ def evaluate(command: EvalCommand) -> int:
     import ray
 
     from app.experiments.eval import evaluate_many, load_policy
-    from app.experiments.grid import check_address
+    from app.experiments.grid import check_address, connect_ray
 
     try:
         if not command.run_dirs:
@@ -238,9 +238,9 @@ def evaluate(command: EvalCommand) -> int:
             load_policy(run_dir)
         if command.address is not None:
             check_address(command.address)
+        connect_ray(command.address)
     except GridInputError as error:
         return _bad_input("eval", error)
-    ray.init(address=command.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         summaries = evaluate_many(
             list(command.run_dirs), episodes=command.episodes, seed=command.seed, record=command.record

@@ -50,6 +50,10 @@ def load_policy(run_dir: Path) -> tuple[Any, GaussianPolicy, int]:
     from ppg_core.networks import GaussianPolicy
     from ppg_core.run_files import RunFiles
 
+    if not run_dir.exists():
+        raise GridInputError(f"eval {run_dir}: no such folder; pass run folders, e.g. GRID_DIR/runs/*/*/s*")
+    if not run_dir.is_dir():
+        raise GridInputError(f"eval {run_dir}: a file, not a run folder; pass run folders, e.g. GRID_DIR/runs/*/*/s*")
     if not (run_dir / "checkpoints" / "last.pt").is_file():
         raise GridInputError(
             f"eval {run_dir}: no checkpoints/last.pt; pass a run folder that finished at least one epoch"
@@ -58,7 +62,8 @@ def load_policy(run_dir: Path) -> tuple[Any, GaussianPolicy, int]:
         config = RunFiles.read_config(run_dir)
         state = RunFiles(run_dir).load_checkpoint()
     except ConfigError as error:
-        raise GridInputError(f"eval {run_dir}: {error}") from None
+        # The run-folder reader words its errors for --resume; eval names itself instead.
+        raise GridInputError(f"eval {run_dir}: {str(error).removeprefix(f'--resume {run_dir}: ')}") from None
     spaces = env_spaces(config.env)
     policy = GaussianPolicy(spaces.obs_dim, spaces.act_dim, config.hidden_sizes, config.log_std_init)
     policy.load_state_dict(state["policy"])

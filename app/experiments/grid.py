@@ -7,8 +7,10 @@ submits them, watches their run folders for the progress line, and keeps the man
 - A finished run is never run again. Every other run is submitted; inside its task, a run
   folder with ``checkpoints/last.pt`` resumes from it (the Trainer's resume), and a folder
   cut before its first checkpoint starts anew.
-- A task that raises is retried once by Ray itself (``max_retries=1, retry_exceptions=True``;
-  the retry resumes from the checkpoint); a second failure is recorded with its error.
+- A run that fails (its task raises, or its worker process dies) is submitted once more, with a
+  ``retry`` line in grid.log; the retry resumes from the checkpoint. A second failure is recorded
+  in the manifest with its error, and the report leaves the run out with a note. Ray's own retries
+  are off, so every attempt is one the driver made and logged.
 - Ctrl-C (or SIGTERM) cancels every task: Ray raises KeyboardInterrupt inside each, the
   Trainer closes its envs and recorder, and ``last.pt`` keeps the last whole epoch, so the
   same command resumes the grid. A SIGKILL of the driver loses at most each run's epoch in flight.
@@ -17,8 +19,10 @@ submits them, watches their run folders for the progress line, and keeps the man
 from __future__ import annotations
 
 import csv
+import os
 import shutil
 import socket
+import subprocess
 import sys
 import time
 import uuid
@@ -37,7 +41,10 @@ PROGRESS_SECS = 2.0
 ADDRESS_TIMEOUT_SECS = 30.0
 CANCEL_WAIT_SECS = 30.0
 TASK_MARKER = "grid_task.txt"
-"""Written by a run's task when it starts, with the token of the grid invocation that submitted it."""
+"""Written by a run's task when it starts: the token of the grid invocation that submitted it, then
+the task's process id (one per line)."""
+ATTEMPTS = 2
+"""A run's first try and its one retry."""
 
 
 class RunFailed(RuntimeError):
@@ -63,7 +70,7 @@ def train_run(config_data: dict[str, Any], token: str) -> dict[str, Any]:
         observers=[QueuedObserver(RerunRecorder(run_dir / "run.rrd"))],
         resume=resume,
     )
-    (run_dir / TASK_MARKER).write_text(token)
+    (run_dir / TASK_MARKER).write_text(f"{token}\n{os.getpid()}\n")
     result = trainer.run()
     if result.status != "finished":
         raise RunFailed(f"{result.status} at epoch {result.epochs_done}: {result.reason}")
@@ -71,26 +78,73 @@ def train_run(config_data: dict[str, Any], token: str) -> dict[str, Any]:
 
 
 def env_steps_done(run_dir: Path) -> int:
-    """TotalEnvInteracts of the run's last finished epoch (0 before the first)."""
+    """TotalEnvInteracts of the run's last finished epoch (0 before the first, or when the folder
+    cannot be read: the run's own task then fails and reports why)."""
     try:
         with open(run_dir / "progress.csv", newline="") as handle:
             rows = list(csv.DictReader(handle))
-    except FileNotFoundError:
+    except OSError:
         return 0
     return int(rows[-1]["TotalEnvInteracts"]) if rows else 0
 
 
 def check_address(address: str) -> None:
-    """:class:`GridInputError` unless HOST:PORT accepts a connection within 30 s."""
+    """:class:`GridInputError` unless a Ray head answers at HOST:PORT within 30 s.
+
+    A TCP connection is not enough (a proxy or another server may accept it, and Ray's own
+    client then retries for minutes): a child process asks the head's GCS for a key with
+    Ray's own client, under this process's environment (RAY_AUTH_MODE, RAY_AUTH_TOKEN), and is
+    killed at the deadline.
+    """
     host, colon, port = address.rpartition(":")
     if not colon or not port.isdigit():
         raise GridInputError(f"--address {address!r} is malformed: give HOST:PORT of a Ray head, e.g. 10.0.0.5:6379")
+    deadline = time.monotonic() + ADDRESS_TIMEOUT_SECS
+    not_a_head = f"--address {address}: no Ray head answers there"
+    start_one = f"start one with `ray start --head --port {port}`"
     try:
         with socket.create_connection((host, int(port)), timeout=ADDRESS_TIMEOUT_SECS):
             pass
     except OSError as error:
+        raise GridInputError(f"{not_a_head} ({error.strerror or error}); {start_one}") from None
+    try:
+        probe = subprocess.run(
+            [sys.executable, "-c", GCS_PROBE, address],
+            capture_output=True,
+            text=True,
+            timeout=max(1.0, deadline - time.monotonic()),
+        )
+    except subprocess.TimeoutExpired:
         raise GridInputError(
-            f"--address {address}: no Ray head answers there ({error.strerror or error}); start one with `ray start --head --port {port}`"
+            f"{not_a_head} (something accepts connections but gave no Ray answer within {ADDRESS_TIMEOUT_SECS:.0f} s); {start_one}"
+        ) from None
+    if probe.returncode != 0:
+        errors = [line for line in probe.stderr.splitlines() if line.startswith("ray.exceptions.")]
+        reason = errors[-1].removeprefix("ray.exceptions.") if errors else f"exit code {probe.returncode}"
+        if reason.startswith("AuthenticationError"):
+            raise GridInputError(
+                f"--address {address}: the Ray head wants its token: set RAY_AUTH_MODE=token and RAY_AUTH_TOKEN "
+                "(or ~/.ray/auth_token) to the head's token, as on every node"
+            )
+        raise GridInputError(f"{not_a_head} ({reason[:120]}); {start_one}")
+
+
+GCS_PROBE = "import sys; from ray._raylet import GcsClient; GcsClient(address=sys.argv[1]).internal_kv_get(b'ppg-viz', None, timeout=10)"
+"""The child process of :func:`check_address`: Ray's own GCS client, one key read."""
+
+
+def connect_ray(address: str | None) -> None:
+    """``ray.init``: a Ray of this process's own, or the cluster at HOST:PORT; :class:`GridInputError` in one line if it fails.
+
+    Without an address, ``ray.init()`` would join any cluster ``ray start`` left on this machine
+    (and wait forever on one that died); ``"local"`` always starts a fresh one.
+    """
+    try:
+        ray.init(address=address or "local", include_dashboard=False, log_to_driver=False, configure_logging=False)
+    except (ConnectionError, RuntimeError, ray.exceptions.RayError) as error:
+        reason = str(error).strip().splitlines()
+        raise GridInputError(
+            f"{'--address ' + address if address else 'local Ray'}: ray.init failed ({reason[-1][:160] if reason else type(error).__name__})"
         ) from None
 
 
@@ -142,6 +196,7 @@ class Submitted:
     target_steps: int
     steps_at_start: int
     started: float
+    attempt: int = 1
 
 
 def format_secs(secs: float) -> str:
@@ -173,13 +228,17 @@ def run_grid(
     Raises KeyboardInterrupt after cancelling every task when interrupted.
     """
     token = uuid.uuid4().hex
-    task = ray.remote(train_run).options(num_cpus=cpus_per_run, max_retries=1, retry_exceptions=True)
+    task = ray.remote(train_run).options(num_cpus=cpus_per_run, max_retries=0)
     pending: dict[ray.ObjectRef, Submitted] = {}
-    for key, data in configs.items():
+
+    def submit(key: RunKey, attempt: int) -> None:
         run_dir = key.run_dir(grid_dir)
-        total_steps = _target_steps(data)
-        pending[task.remote(data, token)] = Submitted(key, run_dir, total_steps, env_steps_done(run_dir), time.time())
+        submitted = Submitted(key, run_dir, _target_steps(configs[key]), env_steps_done(run_dir), time.time(), attempt)
+        pending[task.remote(configs[key], token)] = submitted
         manifest.runs[key.name].state = "queued"
+
+    for key in configs:
+        submit(key, 1)
     manifest.save(grid_dir)
     started = time.time()
     done_steps = 0
@@ -194,9 +253,13 @@ def run_grid(
                     entry.epochs_done = ray.get(ref)["epochs_done"]
                     entry.state, entry.error = "done", ""
                     line = f"done    {submitted.key.name} in {time.time() - submitted.started:.1f} s, {entry.epochs_done} epochs"
-                except ray.exceptions.RayTaskError as error:
-                    entry.state, entry.error = "failed", _last_line(error)
-                    line = f"failed  {submitted.key.name} after 2 attempts: {entry.error}"
+                except ray.exceptions.RayError as error:
+                    if submitted.attempt < ATTEMPTS:
+                        submit(submitted.key, submitted.attempt + 1)
+                        line = f"retry   {submitted.key.name} (attempt {submitted.attempt + 1} of {ATTEMPTS}) after: {_last_line(error)}"
+                    else:
+                        entry.state, entry.error = "failed", _last_line(error)
+                        line = f"failed  {submitted.key.name} after {ATTEMPTS} attempts: {entry.error}"
                 done_steps += env_steps_done(submitted.run_dir) - submitted.steps_at_start
                 log.write(f"{datetime.now():%Y-%m-%d %H:%M:%S} {line}\n")
                 log.flush()
@@ -204,8 +267,7 @@ def run_grid(
             running_steps, remaining = 0, 0
             for submitted in pending.values():
                 steps = env_steps_done(submitted.run_dir)
-                marker = submitted.run_dir / TASK_MARKER
-                if marker.is_file() and marker.read_text() == token:
+                if task_token(submitted.run_dir) == token:
                     manifest.runs[submitted.key.name].state = "running"
                 running_steps += steps - submitted.steps_at_start
                 remaining += submitted.target_steps - steps
@@ -218,6 +280,14 @@ def run_grid(
     finally:
         log.close()
     return all(entry.state == "done" for entry in manifest.runs.values())
+
+
+def task_token(run_dir: Path) -> str:
+    """The token of the grid invocation whose task last started in ``run_dir`` ("" if none)."""
+    try:
+        return (run_dir / TASK_MARKER).read_text().split("\n")[0]
+    except OSError:
+        return ""
 
 
 def _cancel(

@@ -150,6 +150,8 @@ class Manifest:
 def load_manifest(grid_dir: Path, *, what: str) -> Manifest:
     """Read ``GRID_DIR/grid.json``; :class:`GridInputError` if the folder is not a grid (``what`` names the command)."""
     path = grid_dir / MANIFEST_NAME
+    if not grid_dir.exists():
+        raise GridInputError(f"{what} {grid_dir}: no such folder; pass the --out of a ppg-viz grid")
     if not path.is_file():
         raise GridInputError(
             f"{what} {grid_dir}: not a grid folder (no {MANIFEST_NAME}); pass the --out of a ppg-viz grid"

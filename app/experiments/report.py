@@ -162,7 +162,7 @@ def missing_notes(manifest: Manifest, runs: dict[RunKey, RunData]) -> list[str]:
     for key, run in runs.items():
         entry = manifest.runs[key.name]
         if entry.state == "failed":
-            notes.append(f"{key.name}: failed ({entry.error}); left out of the table")
+            notes.append(f"{key.name}: failed ({entry.error}); left out of the table and the figures")
         elif entry.state != "done":
             notes.append(f"{key.name}: {entry.state}, {len(run.progress)} epochs so far; curves show what is there")
         elif run.episodes is None:
@@ -178,14 +178,16 @@ def write_report(grid_dir: Path, manifest: Manifest) -> Path:
     out.mkdir(exist_ok=True)
     runs = read_runs(grid_dir, manifest)
     spec = manifest.spec
-    rows = table_rows(runs, spec.envs, spec.algos)
+    # A run that failed twice is left out of the table and the figures; missing_notes says so.
+    kept = {key: run for key, run in runs.items() if manifest.runs[key.name].state != "failed"}
+    rows = table_rows(kept, spec.envs, spec.algos)
     with open(out / "table1.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=TABLE_COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
     table = table_markdown(rows, spec.algos) if rows else "No evaluated run yet: run ppg-viz eval on the grid's runs.\n"
     (out / "table1.md").write_text(table)
-    progress = {key: run.progress for key, run in runs.items()}
+    progress = {key: run.progress for key, run in kept.items()}
     runaway = spec.train.get("target_kl") is None
     figures = make_figures(out, progress, runaway=runaway)
     write_grid_recording(out / "grid.rrd", progress)

@@ -110,8 +110,12 @@ class TrainConfig:
     resume: Path | None = None
     """Continue the run in this folder from its last checkpoint, appending to its files."""
 
-    torch_threads: int | None = None
-    """Threads torch uses for the updates. Default: usable CPU cores."""
+    torch_threads: int = 1
+    """Threads torch uses for the policy and value updates. One by default: a 64x64
+    network's full-batch updates over 4000 samples gain little from more, lose badly when
+    the cores are busy (env workers, a browser, a grid: on a loaded 2-core machine 160
+    value steps took 2 s with one thread and 45 s with two), and sums split over another
+    number of threads round differently, so one thread gives the same run on every machine."""
 
     # ---- derived values (never written at run time) -----------------------------------
 
@@ -191,7 +195,7 @@ class TrainConfig:
             (self.batch_first_epochs < 0, f"--batch-first-epochs must be >= 0, got {self.batch_first_epochs}"),
             (self.batch_every_epochs <= 0, f"--batch-every-epochs must be positive, got {self.batch_every_epochs}"),
             (
-                self.torch_threads is not None and self.torch_threads <= 0,
+                self.torch_threads <= 0,
                 f"--torch-threads must be positive, got {self.torch_threads}",
             ),
         ]
@@ -223,6 +227,8 @@ class TrainConfig:
                 values[key] = Path(values[key])
         if "hidden_sizes" in values:
             values["hidden_sizes"] = tuple(values["hidden_sizes"])
+        if values.get("torch_threads", 1) is None:  # older files: "the usable cores", now one thread
+            values["torch_threads"] = 1
         return cls(**values)
 
 

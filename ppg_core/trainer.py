@@ -29,7 +29,7 @@ from ppg_core.checkpoints import (
     kept_epoch_state,
     restore_checkpoint,
 )
-from ppg_core.config import TrainConfig, usable_cores
+from ppg_core.config import TrainConfig
 from ppg_core.control import Control
 from ppg_core.diagnostics import PlaneStatistics
 from ppg_core.envs import DEFAULT_TOTAL_STEPS, env_family, env_spaces
@@ -164,7 +164,7 @@ class Trainer:
     def run(self) -> RunResult:
         """Train until the last epoch, a stop request, or a NaN; returns how it ended."""
         config = self.config
-        torch.set_num_threads(config.torch_threads or usable_cores())
+        torch.set_num_threads(config.torch_threads)
         info = RunInfo(
             config=config.to_dict(),
             algo=config.algo,

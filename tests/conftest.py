@@ -59,6 +59,22 @@ class BrokenAfter(gym.Env):
         return observation, reward, False, False, {}
 
 
+class Unseeded(BrokenAfter):
+    """A tiny real env whose steps draw from the operating system's entropy, not its seed:
+    replaying its actions cannot bring it back, so it resumes inexactly."""
+
+    def step(self, action):
+        observation, reward, terminated, truncated, info = super().step(action)
+        return (
+            observation + np.random.default_rng().standard_normal(3).astype(np.float32),
+            reward,
+            terminated,
+            truncated,
+            info,
+        )
+
+
+gym.register("TestUnseeded-v0", entry_point=Unseeded, kwargs={"after": 10**9})
 gym.register("TestBrokenObservation-v0", entry_point=BrokenAfter, kwargs={"what": "observation"})
 gym.register("TestBrokenReward-v0", entry_point=BrokenAfter, kwargs={"what": "reward"})
 

@@ -1,4 +1,9 @@
-"""`ppg-viz train` when one of its parts is killed for real: the run stops cleanly or goes on, and says so once."""
+"""`ppg-viz train` when one of its parts is killed for real: the run stops cleanly or goes on, and says so once.
+
+The parts: an env worker, the rerun server, the robot render process (SIGKILL), the trainer
+itself stalled (SIGSTOP, 30 s, then SIGCONT), and every browser tab closed (a real Chromium).
+What a rerun server holds is read back by a real client of it, ``rerun --save FILE URL``.
+"""
 
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -356,7 +357,9 @@ class RerunRecorder(BaseObserver):
             self.live_recording.flush(timeout_sec=LIVE_FLUSH_SECS)
         except RuntimeError as error:  # rerun's flush raises RuntimeError for a sink's failure
             broken, self.live_recording = self.live_recording, None
-            broken.disconnect()
+            # Dropping a stream waits for its gRPC thread: never on this thread, in case that
+            # thread waits on a server that takes no data.
+            threading.Thread(target=broken.disconnect, name="live-stream-close", daemon=True).start()
             url = self.live.recover(str(error)) if self.live is not None else None
             if url is None:
                 self.live_lost = True

@@ -199,22 +199,31 @@ def free_port() -> int:
 
 @pytest.mark.slow
 def test_tiny_grid_on_a_ray_cluster_joined_with_address(tmp_path: Path) -> None:
+    """A real head with token authentication: a driver without the token is one line, exit 2; with
+    RAY_AUTH_MODE=token and RAY_AUTH_TOKEN (as the README tells) the grid runs on the cluster."""
+    import secrets
+
     port = free_port()
     ray_bin = str(Path(sys.executable).parent / "ray")
-    # Ray 2.60 authenticates drivers with a token by default; this throwaway loopback cluster opts out.
-    env = {**os.environ, "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0", "RAY_AUTH_MODE": "disabled"}
+    token = secrets.token_hex(32)
+    plain = {k: v for k, v in os.environ.items() if k not in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_ADDRESS")}
+    with_token = {**plain, "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0", "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token}
     subprocess.run([ray_bin, "start", "--head", "--port", str(port), "--num-cpus", "2", "--include-dashboard", "false"],
-                   check=True, capture_output=True, timeout=120, env=env)  # fmt: skip
+                   check=True, capture_output=True, timeout=120, env=with_token)  # fmt: skip
     try:
         out = tmp_path / "grid"
-        result = subprocess.run(
-            grid_args(out, "--address", f"127.0.0.1:{port}"), capture_output=True, text=True, timeout=300
-        )
+        address = ["--address", f"127.0.0.1:{port}"]
+        refused = subprocess.run(grid_args(out, *address), capture_output=True, text=True, timeout=120, env=plain)
+        assert refused.returncode == 2, refused.stderr
+        line = [line for line in refused.stderr.splitlines() if not line.startswith("[")]  # Ray's own native log
+        assert len(line) == 1 and "wants its token" in line[0] and "RAY_AUTH_TOKEN" in line[0], refused.stderr
+        assert not out.exists()
+        result = subprocess.run(grid_args(out, *address), capture_output=True, text=True, timeout=300, env=with_token)
         assert result.returncode == 0, result.stderr
         assert_complete(out, 2)
         assert not list(out.glob(".probe-*")), "the storage probe cleans up after itself"
     finally:
-        subprocess.run([ray_bin, "stop"], capture_output=True, timeout=120, env=env)
+        subprocess.run([ray_bin, "stop"], capture_output=True, timeout=120, env=with_token)
 
 
 def bad(tmp_path: Path, capsys: pytest.CaptureFixture[str], **changes: object) -> str:

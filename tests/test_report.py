@@ -77,3 +77,27 @@ def test_report_on_a_folder_that_is_not_a_grid(tmp_path: Path, capsys: pytest.Ca
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "no such folder" in lines[0]
     assert not (tmp_path / "missing").exists()
+
+
+def test_the_iqm_ci_comes_from_rliable_where_it_imports(grid_dir: Path) -> None:
+    from app.experiments import report as report_module
+
+    if report_module.get_interval_estimates is None:
+        pytest.skip("rliable's get_interval_estimates does not import here (its arch < 8 fails under pandas 3)")
+    from rliable.library import get_interval_estimates
+
+    table = pd.read_csv(grid_dir / "report" / "table1.csv")
+    row = table[(table["env"] == ENV) & (table["algo"] == "ppg")].iloc[0]
+    episodes = [pd.read_csv(grid_dir / "runs" / ENV / "ppg" / f"s{seed}" / "eval.csv") for seed in (1, 2)]
+    seed_means = np.array([[e[e["mode"] == "stochastic"]["return"].mean()] for e in episodes])
+    _, intervals = get_interval_estimates(
+        {"ppg": seed_means},
+        lambda scores: np.array([aggregate_iqm(scores)]),
+        reps=report_module.BOOTSTRAP_REPS,
+        random_state=np.random.RandomState(0),
+    )
+    assert (row["iqm_ci_low"], row["iqm_ci_high"]) == pytest.approx(tuple(intervals["ppg"][:, 0]))
+    assert (
+        "The IQM's 95% CIs come from rliable's get_interval_estimates"
+        in (grid_dir / "report" / "report.md").read_text()
+    )

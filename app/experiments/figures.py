@@ -20,6 +20,10 @@ import pandas as pd
 
 from app.experiments.grid_recording import ALGO_COLOURS
 from app.experiments.manifest import RunKey
+from ppg_core.config import TrainConfig
+
+DEFAULT_TARGET_KL = TrainConfig.target_kl
+"""The early stop's threshold the runaway runs switch off, drawn for reference in Fig. 3."""
 
 ALGO_LABELS = {"ppg": "PPG", "ppo": "PPO", "vpg": "VPG", "ppg-nclip": "PPG-NCLIP", "ppo-nclip": "PPO-NCLIP"}
 
@@ -33,16 +37,29 @@ def seed_band(frames: list[pd.DataFrame], column: str) -> tuple[np.ndarray, np.n
 
 
 def _plot_algos(
-    axis, progress: dict[RunKey, pd.DataFrame], env: str, algos: list[str], column: str, ylabel: str
+    axis,
+    progress: dict[RunKey, pd.DataFrame],
+    env: str,
+    algos: list[str],
+    column: str,
+    ylabel: str,
+    *,
+    per_seed: bool = False,
 ) -> None:
+    """Mean over seeds per algo, with a +/- one std band, or (``per_seed``) with each seed's own
+    thin line: a runaway starts at a different epoch in each seed, and a band would blur it."""
     for algo in algos:
         frames = [frame for key, frame in progress.items() if key.env == env and key.algo == algo and not frame.empty]
         if not frames:
             continue
         steps, mean, std = seed_band(frames, column)
         colour = np.array(ALGO_COLOURS.get(algo, (120, 120, 120))) / 255
-        axis.plot(steps, mean, color=colour, label=f"{ALGO_LABELS.get(algo, algo)} ({len(frames)} seeds)")
-        axis.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.2, linewidth=0)
+        axis.plot(steps, mean, color=colour, label=f"{ALGO_LABELS.get(algo, algo)} (mean of {len(frames)} seeds)")
+        if per_seed:
+            for frame in frames:
+                axis.plot(frame["TotalEnvInteracts"], frame[column], color=colour, alpha=0.45, linewidth=0.8)
+        else:
+            axis.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.2, linewidth=0)
     axis.set_xlabel("env steps")
     axis.set_ylabel(ylabel)
     axis.grid(alpha=0.3)
@@ -80,9 +97,17 @@ def make_figures(out_dir: Path, progress: dict[RunKey, pd.DataFrame], *, runaway
             made.append((_save(figure, out_dir / f"kl_{env}.png"), f"{env}: KL per epoch (Fig. 6)"))
         if runaway and {(env, algo) for algo in RUNAWAY_ALGOS} <= present:
             figure, (top, bottom) = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
-            _plot_algos(top, progress, env, list(RUNAWAY_ALGOS), "AverageEpRet", "average return")
-            _plot_algos(bottom, progress, env, list(RUNAWAY_ALGOS), "KL", "k1 KL at the last policy step")
-            top.set_title(f"{env}: VPG against VPG with n iterations (PPG-NCLIP)")
+            runaway_algos = list(RUNAWAY_ALGOS)
+            _plot_algos(top, progress, env, runaway_algos, "AverageEpRet", "average return", per_seed=True)
+            _plot_algos(bottom, progress, env, runaway_algos, "KL", "k1 KL at the last policy step", per_seed=True)
+            # KL spans 1e-4 (one VPG step) to hundreds (the runaway), and k1 can dip below 0: symlog shows both.
+            bottom.set_yscale("symlog", linthresh=1e-3)
+            bottom.axhline(DEFAULT_TARGET_KL, color="black", linestyle="--", linewidth=0.8)
+            bottom.annotate(
+                f"target KL {DEFAULT_TARGET_KL} (the early stop, off in these runs)",
+                (0.01, DEFAULT_TARGET_KL), xycoords=("axes fraction", "data"), fontsize=7, va="bottom",
+            )  # fmt: skip
+            top.set_title(f"{env}: VPG against VPG with n iterations (PPG-NCLIP)\nthin lines: each seed")
             made.append((_save(figure, out_dir / f"runaway_{env}.png"), f"{env}: VPG with n iterations (Fig. 3)"))
     return made
 

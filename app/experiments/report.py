@@ -22,6 +22,11 @@ import numpy as np
 import pandas as pd
 from rliable.metrics import aggregate_iqm  # type: ignore[import-untyped]
 
+try:
+    from rliable.library import get_interval_estimates  # type: ignore[import-untyped]
+except TypeError:  # rliable 1.2 needs arch < 8, and arch 7.2 fails to import under pandas 3 (deprecate_kwarg)
+    get_interval_estimates = None
+
 from app.experiments.figures import RUNAWAY_ALGOS, make_figures
 from app.experiments.grid_recording import write_grid_recording
 from app.experiments.manifest import Manifest, RunKey
@@ -40,8 +45,8 @@ def stratified_bootstrap_ci(
 ) -> tuple[float, float]:
     """Percentile CI of ``statistic`` over ``scores [runs, tasks]``, resampling runs within each task.
 
-    The same estimator as rliable's ``get_interval_estimates`` (StratifiedBootstrap, percentile);
-    rliable's own is not called because it needs arch < 8, which fails to import under pandas 3.
+    The same estimator as rliable's ``get_interval_estimates`` (StratifiedBootstrap, percentile),
+    used only where rliable's own cannot import (see :data:`CI_ESTIMATOR`).
     """
     rng = np.random.default_rng(seed)
     runs, tasks = scores.shape
@@ -49,6 +54,28 @@ def stratified_bootstrap_ci(
     samples = np.array([statistic(np.take_along_axis(scores, pick, axis=0)) for pick in picks])
     tail = (1 - confidence) / 2 * 100
     low, high = np.percentile(samples, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+CI_ESTIMATOR = (
+    "rliable's get_interval_estimates (stratified bootstrap, percentile)"
+    if get_interval_estimates is not None
+    else "a stratified percentile bootstrap written here: rliable's own does not import (its arch < 8 fails under pandas 3)"
+)
+"""Which estimator gave the IQM's CIs; report.md says it."""
+
+
+def iqm_ci(seed_means: np.ndarray, *, reps: int = BOOTSTRAP_REPS, seed: int = 0) -> tuple[float, float]:
+    """95% CI of the IQM of ``seed_means [seeds, 1]``: rliable's own bootstrap where it imports."""
+    if get_interval_estimates is None:
+        return stratified_bootstrap_ci(seed_means, aggregate_iqm, reps=reps, seed=seed)
+    _, intervals = get_interval_estimates(
+        {"run": seed_means},
+        lambda scores: np.array([aggregate_iqm(scores)]),
+        reps=reps,
+        random_state=np.random.RandomState(seed),
+    )
+    low, high = intervals["run"][:, 0]
     return float(low), float(high)
 
 
@@ -100,7 +127,7 @@ def table_rows(
                     if run.episodes is not None
                 ]
             )
-            low, high = stratified_bootstrap_ci(seed_means, aggregate_iqm, reps=BOOTSTRAP_REPS, seed=0)
+            low, high = iqm_ci(seed_means)
             paper = paper_cell(env, algo)
             rows.append(
                 {
@@ -204,7 +231,8 @@ def write_report(grid_dir: Path, manifest: Manifest) -> Path:
         "## Table 1: trained model evaluations\n\n"
         "Return: mean ± std over all evaluated episodes of all seeds (stochastic policy); entropy: mean ± std over the "
         "seeds' models, per action dimension. The paper's cells are from its Table 1 (MuJoCo rows are -v2 envs at 20M "
-        f"steps, Bullet rows -v0 envs at 4M steps). Also in table1.csv, with the mean-action returns.\n\n{table}\n"
+        f"steps, Bullet rows -v0 envs at 4M steps). Also in table1.csv, with the mean-action returns. "
+        f"The IQM's 95% CIs come from {CI_ESTIMATOR}.\n\n{table}\n"
         "## Figures\n\n"
         + "".join(f"### {caption}\n\n![{caption}]({path.name})\n\n" for path, caption in figures)
         + "## The curves in rerun\n\n`ppg-viz replay "

@@ -44,8 +44,12 @@ def test_eval_command_records_frames_and_refuses_a_folder_without_checkpoint(
     from rerun.chunk import RrdReader
 
     assert evaluate(EvalCommand(run_dirs=(run_dir,), episodes=1, seed=0, record=1)) == 0
-    entities = {chunk.entity_path.lstrip("/") for chunk in RrdReader(str(run_dir / "eval.rrd")).stream()}
-    assert {"eval/stochastic/episode_0/camera", "eval/mean/episode_0/camera"} <= entities
+    frames: dict[str, int] = {}
+    for chunk in RrdReader(str(run_dir / "eval.rrd")).stream():
+        frames[chunk.entity_path.lstrip("/")] = frames.get(chunk.entity_path.lstrip("/"), 0) + chunk.num_rows
+    lengths = {row.split(",")[0]: int(row.split(",")[3]) for row in (run_dir / "eval.csv").read_text().splitlines()[1:]}
+    for mode in ("stochastic", "mean"):  # one robot frame per step of the episode eval.csv counts
+        assert frames[f"eval/{mode}/episode_0/camera"] == lengths[mode] > 0
     empty = tmp_path / "not_a_run"
     empty.mkdir()
     capsys.readouterr()

@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 
 Mode = Literal["stochastic", "mean"]
 MODES: tuple[Mode, ...] = ("stochastic", "mean")
+MODE_LABELS: dict[Mode, str] = {"stochastic": "stochastic policy", "mean": "mean action"}
 
 
 @dataclass(frozen=True)
@@ -151,6 +152,7 @@ def record_episodes(run_dir: Path, config: Any, policy: GaussianPolicy, *, seed:
     episodes), as PNG frames in ``eval.rrd``; ``ppg-viz replay run_dir/eval.rrd`` shows them."""
     import gymnasium as gym
     import rerun as rr
+    import rerun.blueprint as rrb
 
     from app.robot import encode_png
     from ppg_core.envs import quiet_native_output, register_envs
@@ -163,6 +165,13 @@ def record_episodes(run_dir: Path, config: Any, policy: GaussianPolicy, *, seed:
     recording = rr.RecordingStream("ppg_viz", recording_id=f"{run_dir.name}-eval")
     recording.save(str(path))
     recording.send_recording_name(f"eval {config.algo} {config.env} seed {config.seed}")
+    # One named view per episode: the entity paths alone all end in ".../episode_0/camera".
+    views = [
+        rrb.Spatial2DView(origin=f"eval/{mode}/episode_{k}", name=f"{MODE_LABELS[mode]}, episode {k}")
+        for mode in MODES
+        for k in range(count)
+    ]
+    recording.send_blueprint(rrb.Blueprint(rrb.Grid(*views), collapse_panels=False))
     try:
         for mode in MODES:
             for k in range(count):

@@ -33,6 +33,8 @@ class Options:
     epochs: int = 4
     raw_steps: int = 6000
     """Random-action steps per raw-stepping measurement."""
+    torch_threads: int = 1
+    """--torch-threads of the training runs (run 1 and 2 one after the other to compare)."""
 
 
 def raw_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
@@ -65,15 +67,19 @@ def training_steps_per_second(config: TrainConfig) -> float:
 
 def main(args: Options) -> None:
     raws = [raw_steps_per_second(args.env, args.raw_steps)]
-    single = training_steps_per_second(TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, num_envs=1))
+    threads = args.torch_threads
+    single = training_steps_per_second(
+        TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, num_envs=1, torch_threads=threads)
+    )
     raws.append(raw_steps_per_second(args.env, args.raw_steps))
-    default = TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs)
+    default = TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, torch_threads=threads)
     vectorised = training_steps_per_second(default)
     raws.append(raw_steps_per_second(args.env, args.raw_steps))
     raw = sum(raws) / len(raws)
 
     print(
-        f"env {args.env}, algo {args.algo}, {args.epochs} epochs of {default.steps_per_epoch} steps (first one skipped)"
+        f"env {args.env}, algo {args.algo}, {args.epochs} epochs of {default.steps_per_epoch} steps "
+        f"(first one skipped), {threads} torch thread(s)"
     )
     print(
         f"raw random-action stepping, 1 env, 1 process : {raw:8.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in raws)})"

@@ -208,7 +208,7 @@ class TrainCommand:
         keep_serving = self.serve.serve_secs is not None or sys.stdin.isatty()
         if live is not None and result.status == "finished" and keep_serving and not live.lost:
             print(f"training done; the view stays at {live.viewer.url} until Ctrl-C", flush=True)
-            serve_until_done(servers, self.serve.serve_secs, alive=lambda: live.viewer.process.poll() is None)
+            serve_until_done(servers, self.serve.serve_secs, alive=live.serving)
         else:
             stop_all(servers, EXIT_OK)
         if result.status == "env_worker_died":

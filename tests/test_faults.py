@@ -1,7 +1,7 @@
 """`ppg-viz train` when one of its parts is killed for real: the run stops cleanly or goes on, and says so once.
 
 The parts: an env worker, the rerun server, the robot render process (SIGKILL), the trainer
-itself stalled (SIGSTOP, 30 s, then SIGCONT), and every browser tab closed (a real Chromium).
+itself stalled (SIGSTOP, 45 s, then SIGCONT), and every browser tab closed (a real Chromium).
 What a rerun server holds is read back by a real client of it, ``rerun --save FILE URL``.
 """
 
@@ -210,13 +210,15 @@ def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_
         ports = ports_of(server)
         os.killpg(server, signal.SIGKILL)  # the console script and the native server under it
         wait_until(lambda: "training done" in (tmp_path / "stdout.txt").read_text(), "end of training", process, 120)
-        (restarted,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
-        assert restarted != server and ports_of(restarted) == ports
+        servers = lambda: [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]  # noqa: E731
+        wait_until(lambda: len(servers()) == 1 and server not in servers(), "a restarted server alone", process, 60)
+        (restarted,) = servers()
+        assert ports_of(restarted) == ports
         seen = epochs_on_server(f"rerun+http://127.0.0.1:{ports[0]}/proxy", tmp_path / "client.rrd", epochs - 1)
     finally:
         stop_serving(process)
-    assert process.returncode == 0, (tmp_path / "stderr.txt").read_text()
     stderr = (tmp_path / "stderr.txt").read_text()
+    assert process.returncode == 0, stderr
     assert "Traceback" not in stderr and "ERROR" not in stderr, stderr
     assert our_lines(tmp_path) == [
         f"ppg-viz: live view lost: the rerun server (pid {server}) killed by SIGKILL; restarted it with the run so "
@@ -228,13 +230,13 @@ def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_
 
 
 @pytest.mark.slow
-def test_a_trainer_stalled_30_s_re_connects_its_live_stream_by_itself_and_says_so_once(tmp_path: Path) -> None:
+def test_a_trainer_stalled_45_s_re_connects_its_live_stream_by_itself_and_says_so_once(tmp_path: Path) -> None:
     run_dir, epochs = tmp_path / "run", 12
     process = start_logged(tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *LIVE_PORTS)
     try:
         wait_for_epochs(process, run_dir, 2)
         os.kill(process.pid, signal.SIGSTOP)  # a laptop suspended mid-run; the rerun server goes on
-        time.sleep(30)  # the stall itself: rerun's server drops the quiet stream after about 20-30 s
+        time.sleep(45)  # rerun's server dropped a stream quiet for 30 s in 3 tries of 4, for 22 s in none
         os.kill(process.pid, signal.SIGCONT)
         wait_until(lambda: "training done" in (tmp_path / "stdout.txt").read_text(), "end of training", process, 120)
         (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]

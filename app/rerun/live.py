@@ -2,14 +2,16 @@
 
 ``run.rrd`` is written by the trainer's own recording stream; the live view is a second
 stream, to a ``rerun --serve-web`` child process (:mod:`app.rerun.viewer`). That stream
-breaks when the server dies, and also when the trainer stalls for about 20 s or more (a
-laptop suspended mid-run, a SIGSTOP): the server then drops the quiet connection, and
+breaks when the server dies, and also when the trainer stalls for about 30 s (a laptop
+suspended mid-run, a SIGSTOP; 22 s did not): the server then drops the quiet connection, and
 rerun's gRPC client, once severed, never re-connects by itself. So the recorder
 (:mod:`app.rerun.recorder`) checks the stream at every epoch's flush and, when it broke, asks
 :meth:`LiveView.recover` where to stream now: to the same server if it still runs, else to a
 new one started on the same ports with the run's files so far, so the page shows the whole
-run again. Each recovery prints one line and records one event; the file never depends on
-any of it. docs/recording.md has the contract.
+run again; a server that runs but takes no data is restarted the same way. Each recovery
+prints one line and records one event; the file never depends on any of it. This module
+imports nothing of rerun's, so that :func:`quiet_rerun_logs` can run before rerun loads.
+docs/recording.md has the contract.
 """
 
 from __future__ import annotations
@@ -24,6 +26,15 @@ from app.rerun.viewer import RerunWebViewer
 from app.serving import ServeError
 from ppg_core.records import EventKind
 from ppg_core.vector_env import exit_description
+
+LIVE_FLUSH_SECS = 10.0
+"""How long an epoch's flush waits for the live stream: longer means the server took no data
+(hung, or too slow to be live), and it is restarted (the file's flush always waits)."""
+
+LIVE_HANG_SECS = 20.0
+"""A recorder call this long is held by the live stream: rerun's send waits for room in a
+queue that a hung server does not drain, and no timeout applies there. The server is then
+stopped, which frees the call with an error, and restarted."""
 
 MAX_RECOVERIES_IN_A_ROW = 3
 """Recoveries with no successful send between them before the live view is given up (a
@@ -69,6 +80,10 @@ class LiveView:
         """True once the live view is given up (the file goes on)."""
         self.recoveries = 0
         self._in_a_row = 0
+        self._coming_back: str | None = None
+        """The line to say once a stream re-opened to the same server delivers."""
+        self._hung_pid: int | None = None
+        """The server :meth:`unblock` stopped."""
         self._lock = threading.Lock()
 
     @property
@@ -83,25 +98,52 @@ class LiveView:
                 return None
             self._in_a_row += 1
             ended = self.viewer.process.poll()
+            pid = self.viewer.process.pid
             if self._in_a_row > MAX_RECOVERIES_IN_A_ROW:
                 self._give_up(
                     f"the stream to the rerun server broke {MAX_RECOVERIES_IN_A_ROW + 1} times in a row ({reason})"
                 )
                 return None
-            if ended is None:  # the server runs: the trainer stalled, or the connection dropped
-                self.recoveries += 1
-                self._report(
-                    "live_view_back",
-                    f"live view re-connected: the stream to the rerun server (pid {self.viewer.process.pid}, still "
-                    f"running) broke ({reason}); the view may miss the snapshots sent just before, "
-                    f"{self.rrd_path.name} keeps them",
-                )
-                return self.viewer.grpc_url
-            return self._restart(f"the rerun server (pid {self.viewer.process.pid}) {exit_description(ended)}")
+            if ended is not None and pid == self._hung_pid:
+                return self._restart(f"the rerun server (pid {pid}) took no data for {LIVE_HANG_SECS:.0f} s")
+            if ended is not None:
+                return self._restart(f"the rerun server (pid {pid}) {exit_description(ended)}")
+            if "timed out" in reason:  # it runs but took no data: hung, or too slow to be live
+                return self._restart(f"the rerun server (pid {pid}) took no data for {LIVE_FLUSH_SECS:.0f} s")
+            # It runs and dropped the stream: the trainer stalled (a quiet stream is dropped
+            # after 22-30 s), or the connection broke. Said once the new stream delivers.
+            self._coming_back = (
+                f"live view re-connected: the stream to the rerun server (pid {pid}, still running) broke "
+                f"({reason}); the view misses what was sent just before, {self.rrd_path.name} keeps it"
+            )
+            return self.viewer.grpc_url
+
+    def serving(self) -> bool:
+        """Whether the view is there, or coming back: a server that :meth:`unblock` stopped is
+        restarted by the recorder, whose call it freed."""
+        return not self.lost and (self.viewer.process.poll() is None or self.viewer.process.pid == self._hung_pid)
+
+    def unblock(self) -> None:
+        """The recorder has been held in the live stream for :data:`LIVE_HANG_SECS` (from its
+        watchdog thread): stop the server, so that the stream fails and :meth:`recover` runs.
+        Nothing to do while a recovery is under way (the recorder is in it, not stuck)."""
+        if not self._lock.acquire(blocking=False):
+            return
+        try:
+            if not self.lost:
+                self._hung_pid = self.viewer.process.pid
+                self.viewer.stop()
+        finally:
+            self._lock.release()
 
     def confirm(self) -> None:
-        """The live stream delivered an epoch: the next break starts a new count."""
-        self._in_a_row = 0
+        """The live stream delivered an epoch: say a re-connection, and start a new count of breaks."""
+        with self._lock:
+            self._in_a_row = 0
+            if self._coming_back is not None:
+                self.recoveries += 1
+                self._report("live_view_back", self._coming_back)
+                self._coming_back = None
 
     def _restart(self, why: str) -> str | None:
         old = self.viewer
@@ -124,6 +166,7 @@ class LiveView:
 
     def _give_up(self, why: str) -> None:
         self.lost = True
+        self._coming_back = None
         self._report(
             "live_view_lost",
             f"live view lost: {why}; training goes on and {self.rrd_path.name} keeps everything: "

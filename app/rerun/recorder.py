@@ -16,13 +16,15 @@ the layout by :mod:`app.rerun.blueprint`; this module sends the data.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Concatenate, ParamSpec, Protocol
 
 import numpy as np
 import rerun as rr
@@ -31,12 +33,14 @@ from app.palette import KL_COLOURS, OBJECTIVE_COLOURS
 from app.plane_geometry import PlaneLines
 from app.rerun.blueprint import blueprint
 from app.rerun.compact import CompactionError, compact_recording
+from app.rerun.live import LIVE_FLUSH_SECS, LIVE_HANG_SECS
 from app.rerun.plane import log_clip, log_plane_frame
 from ppg_core.algorithms import PPG_CLIP, ClipRule, algorithm
 from ppg_core.objectives import classify_points
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo, Settings
 from ppg_core.settings import KeepSchedule
 
+P = ParamSpec("P")
 SCHEMA_VERSION = 2
 APPLICATION_ID = "ppg_viz"
 
@@ -60,11 +64,6 @@ SCALAR_PATHS = (
 )
 
 
-LIVE_FLUSH_SECS = 10.0
-"""How long an epoch's flush waits for the live stream: longer means the server stopped taking
-data, and the stream is treated as broken (the file's flush always waits)."""
-
-
 class LiveLink(Protocol):
     """Where the live stream goes, and what to do when it breaks (:class:`app.rerun.live.LiveView`)."""
 
@@ -72,6 +71,21 @@ class LiveLink(Protocol):
     def grpc_url(self) -> str: ...
     def recover(self, reason: str) -> str | None: ...
     def confirm(self) -> None: ...
+    def unblock(self) -> None: ...
+
+
+def watched(method: Callable[Concatenate[RerunRecorder, P], None]) -> Callable[Concatenate[RerunRecorder, P], None]:
+    """Mark the recorder busy while ``method`` runs, for the live stream's watchdog."""
+
+    @functools.wraps(method)
+    def run(self: RerunRecorder, *args: P.args, **kwargs: P.kwargs) -> None:
+        self._busy_since = time.monotonic()
+        try:
+            method(self, *args, **kwargs)
+        finally:
+            self._busy_since = None
+
+    return run
 
 
 DEFAULT_PLANE_EPOCHS = KeepSchedule(first_epochs=3, every_epochs=50)
@@ -149,6 +163,9 @@ class RerunRecorder(BaseObserver):
         self._last_update = 0
         self._last_env_steps = 0
         self._last_epoch = 0
+        self._busy_since: float | None = None
+        """When the observer call in progress began (None between calls)."""
+        self._ended = threading.Event()
         self._episode_columns_epoch: dict[int, int] = {}
         """The last epoch whose per-point facts each stream (by id) was sent."""
 
@@ -167,6 +184,23 @@ class RerunRecorder(BaseObserver):
         self.recording = self._open(rr.FileSink(str(self.file_path)))
         if self.grpc_url is not None:
             self.live_recording = self._open(rr.GrpcSink(self.grpc_url))
+        if self.live is not None:
+            threading.Thread(target=self._watch_live, name="live-stream-watchdog", daemon=True).start()
+
+    def _watch_live(self) -> None:
+        """Free a call held by the live stream (:data:`app.rerun.live.LIVE_HANG_SECS`), once per call.
+        The seconds are this thread's own ticks, not the clock's: a trainer stopped for a while
+        (SIGSTOP, a suspended laptop) counts none, and its call in progress is not stuck."""
+        watched_call, ticks, freed = None, 0, None
+        while not self._ended.wait(1.0):
+            since, live = self._busy_since, self.live
+            if since is None or since != watched_call:
+                watched_call, ticks = since, 0
+                continue
+            ticks += 1
+            if ticks >= LIVE_HANG_SECS and since != freed and live is not None and self.live_recording is not None:
+                freed = since
+                live.unblock()
 
     def _open(self, sink: rr.FileSink | rr.GrpcSink) -> rr.RecordingStream:
         """A stream of this run's recording to ``sink``, with the run's fixed parts sent."""
@@ -210,6 +244,7 @@ class RerunRecorder(BaseObserver):
 
     # ---- per snapshot ----------------------------------------------------------------------
 
+    @watched
     def on_iteration(self, record: IterationRecord) -> None:
         if self.recording is None:
             return
@@ -322,6 +357,7 @@ class RerunRecorder(BaseObserver):
 
     # ---- per epoch and events --------------------------------------------------------------
 
+    @watched
     def on_epoch(self, record: EpochRecord) -> None:
         self._flush_snapshots()
         if self.recording is None:
@@ -373,6 +409,7 @@ class RerunRecorder(BaseObserver):
             self._live_sent = True
             self.live.confirm()
 
+    @watched
     def on_event(self, record: EventRecord) -> None:
         if self.recording is None:
             return
@@ -400,12 +437,15 @@ class RerunRecorder(BaseObserver):
             stream.set_time("frame", sequence=frame)
             stream.log("robot/camera", image)
 
+    @watched
     def on_run_end(self) -> None:
         self._flush_snapshots()
         if self.recording is not None:
             self._flush_live()
             if self.live_recording is not None:
                 self.live_recording.disconnect()
+                self.live_recording = None
+            self._ended.set()  # nothing live is sent from here on: the compaction may take long
             self.recording.flush()
             self.recording.disconnect()
             self.recording = None

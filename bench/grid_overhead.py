@@ -1,8 +1,9 @@
 """The same short run alone and inside a one-run grid, side by side in one run of this script.
 
 Alone: the grid's own task body (:func:`app.experiments.grid.train_run`) in a fresh process,
-no Ray. In the grid: ``ppg-viz grid`` with that run only, one CPU per run
-(the same: num_workers 1, torch_threads 1). Each pair runs back to back, alternating order.
+no Ray, with ``OMP_NUM_THREADS=1`` as Ray gives a 1-CPU task. In the grid: ``ppg-viz grid``
+with that run only, one CPU per run (the same: num_workers 1, torch_threads 1). Each pair runs
+back to back, alternating order.
 Printed per repeat: the run's training wall time (the last ``Time`` of its timing.csv) and the
 process's end-to-end wall time (Ray's start-up included), and the ratio grid / alone.
 Target (issue 12): the run's wall time inside the grid at most 5% above the lone run's.
@@ -13,6 +14,7 @@ Target (issue 12): the run's wall time inside the grid at most 5% above the lone
 from __future__ import annotations
 
 import csv
+import os
 import statistics
 import subprocess
 import sys
@@ -40,8 +42,10 @@ def alone(root: Path, env: str, epochs: int, steps: int) -> tuple[float, float]:
     run_dir = root / "alone"
     config = TrainConfig(env=env, seed=1, epochs=epochs, steps_per_epoch=steps, num_envs=1, num_workers=1,
                          torch_threads=1, out=run_dir)  # fmt: skip
+    # Ray sets OMP_NUM_THREADS to a task's CPUs in its worker; the lone run gets the same one thread.
+    environment = {**os.environ, "OMP_NUM_THREADS": "1"}
     started = time.perf_counter()
-    subprocess.run([sys.executable, "-c", ALONE, json.dumps(config.to_dict())], check=True)
+    subprocess.run([sys.executable, "-c", ALONE, json.dumps(config.to_dict())], check=True, env=environment)
     return run_wall_secs(run_dir), time.perf_counter() - started
 
 

@@ -62,7 +62,8 @@ class GridCommand:
     """CPUs Ray reserves per run. Default: the cluster's CPUs / the runs to do, at least 1 and at most --num-envs.
     A run's roll-out and update alternate, each using its CPUs in turn, so one CPU per run with many runs keeps
     every core busy with one process each (no oversubscription); with fewer runs than cores each run gets the
-    spare cores as env workers and torch threads. --num-workers and --torch-threads default to this."""
+    spare cores as env workers (--num-workers defaults to this). Torch keeps --torch-threads (1), so a run's
+    results do not depend on the CPUs it was given."""
     address: str | None = None
     """HOST:PORT of a running Ray cluster's head to join (default: a local Ray on this machine). The grid checks
     first that every node sees --out (a probe file written and read back by a task on each node)."""
@@ -157,7 +158,7 @@ def grid(command: GridCommand) -> int:
         )
         execution: dict[str, int | None] = {
             "num_workers": command.train.num_workers or min(cpus_per_run, command.train.num_envs),
-            "torch_threads": command.train.torch_threads or cpus_per_run,
+            "torch_threads": command.train.torch_threads,
         }
         configs = {key: _run_config(spec, key, command.out, execution) for key in todo}
         print(

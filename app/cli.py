@@ -16,6 +16,7 @@ documented field by field for ``--help``, and their checks of bad input read bes
 from __future__ import annotations
 
 import dataclasses
+import re
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -71,6 +72,19 @@ class RerunPorts:
     """rerun's gRPC port (the next free one above it if taken)."""
     web_port: int = 9090
     """The web viewer page's port (the next free one above it if taken)."""
+    server_memory_limit: str = "2GB"
+    """What the rerun server buffers for pages opened later (rerun's units: 500MB, 4GB, 2GiB, 25%); past it
+    the oldest data goes from the live view, never from run.rrd."""
+
+    def check(self) -> None:
+        if not MEMORY_LIMIT.fullmatch(self.server_memory_limit):
+            fail(
+                f"--server-memory-limit {self.server_memory_limit!r} is not a size: give a number with a unit "
+                "(500MB, 4GB, 2GiB) or a share of the machine's memory (25%)"
+            )
+
+
+MEMORY_LIMIT = re.compile(r"\d+(\.\d+)?\s*([kMGT]i?B|B|%)")
 
 
 def start_viewer(
@@ -80,8 +94,15 @@ def start_viewer(
     from app.rerun.viewer import RerunWebViewer
 
     warn_if_public(serve.host)
+    ports.check()
     try:
-        return RerunWebViewer.start(host=serve.host, grpc_port=ports.port, web_port=ports.web_port, files=files)
+        return RerunWebViewer.start(
+            host=serve.host,
+            grpc_port=ports.port,
+            web_port=ports.web_port,
+            files=files,
+            memory_limit=ports.server_memory_limit,
+        )
     except ServeError as error:
         fail(f"{error}{hint}")
 
@@ -151,6 +172,7 @@ class TrainCommand:
         from ppg_core.settings import KeepSchedule
         from ppg_core.trainer import Trainer
 
+        self.ports.check()  # with --no-viewer too: bad input is said before anything starts
         config, run_dir = self.config, self.check()
         servers: list[Server] = []
         viewer = start_viewer(self.serve, self.ports, hint=" (train without it: --no-viewer)") if self.viewer else None

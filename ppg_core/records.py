@@ -255,6 +255,11 @@ class QueuedObserver(BaseObserver):
         self._put_always("on_event", record)
 
     def on_run_end(self) -> None:
+        """Wait for the observer to finish (a recorder closes and compacts its file here):
+        30 s, then, saying so, up to 5 minutes more before giving up on it."""
         self._put_always("on_run_end", None)
         self._queue.put((_CLOSE, None))
         self._thread.join(timeout=30)
+        if self._thread.is_alive():
+            logger.warning("waiting for %s to finish (up to 5 more minutes)", type(self.inner).__name__)
+            self._thread.join(timeout=300)

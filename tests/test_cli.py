@@ -154,3 +154,15 @@ def test_help_documents_every_flag() -> None:
     assert "ppo-nclip" in NAMES
     for name in NAMES:  # --algo's choices are the registry's
         assert name in result.stdout, name
+
+
+def test_the_rerun_servers_memory_limit_is_checked_and_given_to_the_server(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    bad = ppg_viz("train", *ENV, *FAST, "--epochs", "1", "--out", str(out), "--server-memory-limit", "lots")
+    assert_bad_input(bad, "--server-memory-limit 'lots'", "4GB", "25%")
+    assert not out.exists()
+    from app.rerun.viewer import RerunWebViewer
+
+    with RerunWebViewer.start(grpc_port=29876, web_port=29090, memory_limit="300MB") as viewer:
+        command_line = Path(f"/proc/{viewer.process.pid}/cmdline").read_bytes().split(b"\0")
+        assert command_line[command_line.index(b"--server-memory-limit") + 1] == b"300MB"

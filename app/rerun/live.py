@@ -150,7 +150,11 @@ class LiveView:
         old.stop()  # reap it and free its ports (a console script may outlive the native server)
         try:
             new = RerunWebViewer.start(
-                host=old.host, grpc_port=old.grpc_port, web_port=old.web_port, files=run_files(self.rrd_path)
+                host=old.host,
+                grpc_port=old.grpc_port,
+                web_port=old.web_port,
+                files=run_files(self.rrd_path),
+                memory_limit=old.memory_limit,
             )
         except ServeError as error:
             self._give_up(f"{why}, and it could not be restarted ({error})")

@@ -65,6 +65,8 @@ class RerunWebViewer:
     process: subprocess.Popen[bytes]
     files: list[Path] = field(default_factory=list)
     log: IO[bytes] | None = None
+    memory_limit: str = SERVER_MEMORY_LIMIT
+    """What the server may buffer for viewers that connect later (``--server-memory-limit``)."""
 
     @property
     def grpc_url(self) -> str:
@@ -88,6 +90,7 @@ class RerunWebViewer:
         grpc_port: int = DEFAULT_GRPC_PORT,
         web_port: int = DEFAULT_WEB_PORT,
         files: list[Path] | None = None,
+        memory_limit: str = SERVER_MEMORY_LIMIT,
         startup_timeout_secs: float = 30.0,
     ) -> RerunWebViewer:
         """Start on the given ports, or the next free ones above them."""
@@ -103,13 +106,13 @@ class RerunWebViewer:
             "--web-viewer-port",
             str(web_port),
             "--server-memory-limit",
-            SERVER_MEMORY_LIMIT,
+            memory_limit,
             *[str(path) for path in files or []],
         ]
         # Its log goes to a file, never a pipe nobody reads (a full pipe would stall it).
         log = tempfile.TemporaryFile()  # noqa: SIM115  (owned by the viewer, closed in stop())
         process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True)
-        viewer = cls(host, grpc_port, web_port, process, list(files or []), log)
+        viewer = cls(host, grpc_port, web_port, process, list(files or []), log, memory_limit)
         viewer._wait_until_listening(startup_timeout_secs)
         return viewer
 

@@ -179,11 +179,12 @@ class Trainer:
         )
         for observer in self.observers:
             observer.on_run_start(info)
-        envs, tracker = self._start_envs()
+        envs: VectorEnv | None = None
         status: RunStatus = "finished"
         reason = ""
         started = time.perf_counter()
         try:
+            envs, tracker = self._start_envs()  # in here: a worker that dies starting is said like any other
             observations = envs.first_observations
             while self.epoch < self.total_epochs:
                 self._apply_control()
@@ -208,7 +209,8 @@ class Trainer:
             # The folder cannot be written, so no event (events.jsonl is in it): the reason is the line.
             status, reason = "run_folder", str(error)
         finally:
-            envs.close()
+            if envs is not None:
+                envs.close()
             for observer in self.observers:
                 observer.on_run_end()
             self._record_notes()  # what the observers said while ending

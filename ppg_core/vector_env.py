@@ -22,8 +22,8 @@ _Payload = TypeVar("_Payload")
 
 
 class EnvWorkerDied(RuntimeError):
-    """An env worker process ended mid-run (killed, or crashed in native code); the message
-    names the worker, its env and its envs, and how it ended."""
+    """An env worker process ended (killed, or crashed in native code) or its env raised;
+    the message names the worker, its env and its envs, and how it ended."""
 
     def __init__(self, worker: int, message: str) -> None:
         super().__init__(message)
@@ -303,7 +303,8 @@ class VectorEnv:
         except (EOFError, ConnectionResetError) as error:
             raise self._died(self._connections.index(connection)) from error
         if status == "error":
-            raise RuntimeError(f"an env worker failed: {payload}")
+            worker = self._connections.index(connection)
+            raise EnvWorkerDied(worker, f"env worker {worker} ({self.env_id}) failed: {payload}")
         if not isinstance(payload, kind):
             raise RuntimeError(f"an env worker answered with a {type(payload).__name__}, not a {kind.__name__}")
         return payload

@@ -169,3 +169,13 @@ def test_a_slow_viewer_drops_plane_snapshots_never_scalars(tmp_path: Path, recor
         int(event.message.split("dropped ")[1].split()[0]) for event in slow.events if event.kind == "dropped_frames"
     )
     assert 0 < reported <= queued.dropped
+
+
+def test_an_env_worker_that_fails_to_start_stops_the_run_with_its_reason(tmp_path: Path, recorder) -> None:
+    """An env registered in this process only: the spawned env workers cannot make it."""
+    config = TrainConfig(env="TestUnseeded-v0", epochs=1, steps_per_epoch=200, num_envs=2, num_workers=2,
+                         robot_every=0)  # fmt: skip
+    result = Trainer(config, run_dir=tmp_path / "run", observers=[recorder]).run()
+    assert result.status == "env_worker_died" and result.epochs_done == 0
+    assert "env worker 0 (TestUnseeded-v0) failed" in result.reason and "nothing to resume" in result.reason
+    assert recorder.ended == 1  # the observers are told the run ended (the live view stops its server)

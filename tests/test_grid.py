@@ -22,9 +22,11 @@ ENV = "HopperBulletEnv-v0"
 TINY = ["--steps-per-epoch", "200", "--num-envs", "1"]
 
 
-def grid_args(out: Path, *extra: str, epochs: int = 2) -> list[str]:
+def grid_args(
+    out: Path, *extra: str, epochs: int = 2, algos: tuple[str, ...] = ("ppg", "vpg"), seeds: str = "1-2"
+) -> list[str]:
     return [PPG_VIZ, "grid", "--out", str(out), "--envs", ENV,
-            "--algos", "ppg", "vpg", "--seeds", "1-2", *TINY, "--epochs", str(epochs), *extra]  # fmt: skip
+            "--algos", *algos, "--seeds", seeds, *TINY, "--epochs", str(epochs), *extra]  # fmt: skip
 
 
 def manifest(out: Path) -> dict:
@@ -128,21 +130,7 @@ def test_a_run_that_fails_twice_is_reported_and_left_out_of_the_report(tmp_path:
     blocked = out / "runs" / ENV / "vpg" / "s2"
     blocked.parent.mkdir(parents=True)
     blocked.write_text("not a folder")
-    args = [
-        PPG_VIZ,
-        "grid",
-        "--out",
-        str(out),
-        "--envs",
-        ENV,
-        "--algos",
-        "vpg",
-        "--seeds",
-        "1-2",
-        *TINY,
-        "--epochs",
-        "1",
-    ]
+    args = grid_args(out, epochs=1, algos=("vpg",), seeds="1-2")
     result = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert result.returncode == 1, result.stderr
     log = (out / "grid.log").read_text()
@@ -162,21 +150,7 @@ def test_a_run_that_fails_twice_is_reported_and_left_out_of_the_report(tmp_path:
 def test_a_run_whose_process_dies_is_retried_once_from_its_checkpoint(tmp_path: Path) -> None:
     """SIGKILL of one run's own process (the Ray worker): the grid logs a retry, the run resumes from last.pt."""
     out = tmp_path / "grid"
-    args = [
-        PPG_VIZ,
-        "grid",
-        "--out",
-        str(out),
-        "--envs",
-        ENV,
-        "--algos",
-        "vpg",
-        "--seeds",
-        "1",
-        *TINY,
-        "--epochs",
-        "12",
-    ]
+    args = grid_args(out, epochs=12, algos=("vpg",), seeds="1")
     process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     run_dir = out / "runs" / ENV / "vpg" / "s1"
     wait_for(lambda: (run_dir / "progress.csv").is_file() and epochs_of(run_dir) >= 2, "second epoch", 240, process)

@@ -129,4 +129,3 @@ def set_learning_rate(optimizer: torch.optim.Optimizer, learning_rate: float) ->
     """Steer ``optimizer`` to ``learning_rate``, keeping its moment estimates."""
     for group in optimizer.param_groups:
         group["lr"] = learning_rate
-

@@ -81,5 +81,5 @@ class TerminalProgress(BaseObserver):
         )
 
     def on_event(self, record: EventRecord) -> None:
-        if record.kind in ("control", "nan_guard", "resume", "dropped_frames"):
+        if record.kind in ("control", "nan_guard", "resume", "resume_inexact", "dropped_frames"):
             self._write(f"[{record.kind}] {record.message}")

@@ -227,6 +227,7 @@ class Trainer:
         """
         config = self.config
         position = self.env_position
+        where = f"resumed at epoch {self.epoch} ({self.env_steps} env steps) from checkpoints/last.pt"
         if position is None:
             # Env seeds depend on the epoch the envs start at, so even a restart is reproducible.
             seeds = np.random.SeedSequence([config.seed, self.epoch]).generate_state(config.num_envs).tolist()
@@ -234,9 +235,7 @@ class Trainer:
                 config.env, config.max_episode_steps, [int(seed) for seed in seeds], workers=config.workers
             )
             if self.resumed:
-                self._event(
-                    "resume", f"resumed at epoch {self.epoch} ({self.env_steps} env steps) from checkpoints/last.pt"
-                )
+                self._event("resume", where)
                 self._event(
                     "resume_inexact",
                     "checkpoints/last.pt holds no env state (an older ppg-viz wrote it): the envs restart "
@@ -249,7 +248,6 @@ class Trainer:
             workers=config.workers, replays=replays,
         )  # fmt: skip
         differ = envs.not_restored
-        where = f"resumed at epoch {self.epoch} ({self.env_steps} env steps) from checkpoints/last.pt"
         if differ:
             self._event("resume", where)
             self._event(

@@ -50,10 +50,12 @@ def bare_loop(kept: KeptEpoch, iterations: int) -> float:
     optimizer = adam(policy.parameters(), lr=kept.settings.pi_lr)
     objective = algorithm("ppg")
     started = time.perf_counter()
+    with torch.no_grad():  # pi_old on this machine, as rerun_epoch's iteration 0 has it
+        logp_old = policy.log_prob(state["observations"], state["actions"])
     for _ in range(iterations):
         mean, log_std = policy(state["observations"])
         logp = gaussian_log_prob(state["actions"], mean, log_std)
-        terms = objective.terms(logp, state["logp_old"], state["advantages"], kept.settings)
+        terms = objective.terms(logp, logp_old, state["advantages"], kept.settings)
         optimizer.zero_grad(set_to_none=True)
         (-terms.mean()).backward()
         optimizer.step()

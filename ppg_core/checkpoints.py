@@ -176,7 +176,14 @@ def kept_epoch_state(
 ) -> dict[str, Any]:
     """``batches/epoch_XXXXX.pt``: what the what-if lab needs to re-run this epoch's policy
     iterations exactly: the batch, theta_old, and the policy optimizer's state before the
-    first step. Call it before the policy iterations."""
+    first step. Call it before the policy iterations.
+
+    ``logp_old`` is kept for readers of the file (log pi_old(a|s) on the machine that ran the
+    epoch); a re-run does not read it but evaluates theta_old itself, so that its iteration
+    0 has d exactly 0 on whatever machine re-runs it.
+    """
+    with torch.no_grad():
+        logp_old = learners.policy.log_prob(batch.policy.observations, batch.policy.actions)
     return {
         "epoch": epoch,
         "algo": config.algo,
@@ -188,7 +195,7 @@ def kept_epoch_state(
         "observations": batch.policy.observations,
         "actions": batch.policy.actions,
         "advantages": batch.policy.advantages,
-        "logp_old": batch.policy.logp_old,
+        "logp_old": logp_old,
         "policy": {name: value.detach().clone() for name, value in learners.policy.state_dict().items()},
         "policy_optimizer": copy.deepcopy(learners.policy_optimizer.state_dict()),
     }

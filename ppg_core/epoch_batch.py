@@ -1,5 +1,7 @@
 """One epoch's training batch from its roll-out (Algorithm 1, lines 5-6): the values, the
-bootstrapped next values, GAE advantages (normalised) and rewards-to-go, and pi_old's log-probs.
+bootstrapped next values, GAE advantages (normalised) and rewards-to-go. pi_old's
+log-probabilities are not here: the policy iterations evaluate them at iteration 0
+(:func:`ppg_core.policy_update.policy_iterations`).
 
 Samples are flattened time-major: sample ``t * E + e`` is step ``t`` of env ``e``. The
 advantage math itself is in :mod:`ppg_core.gae`; see docs/algorithms.md.
@@ -13,8 +15,7 @@ import numpy as np
 import torch
 
 from ppg_core.gae import gae_advantages, normalise
-from ppg_core.networks import GaussianPolicy, ValueFunction
-from ppg_core.objectives import gaussian_log_prob
+from ppg_core.networks import ValueFunction
 from ppg_core.policy_update import PolicyBatch
 from ppg_core.records import EpochBatch, frozen_array
 from ppg_core.rollout import NonFiniteError, Rollout
@@ -71,14 +72,13 @@ def next_state_values(
 
 def prepare_batch(
     rollout: Rollout,
-    policy: GaussianPolicy,
     value: ValueFunction,
     *,
     epoch: int,
     gamma: float,
     gae_lambda: float,
 ) -> TrainingBatch:
-    """Lines 5-6 for one roll-out of ``T`` steps of ``E`` envs, with pi_old = ``policy``.
+    """Lines 5-6 for one roll-out of ``T`` steps of ``E`` envs.
 
     Raises:
         NonFiniteError: the advantages overflowed (NaN or inf rewards or values).
@@ -98,9 +98,6 @@ def prepare_batch(
     if not np.isfinite(flat_advantages).all():
         raise NonFiniteError("advantages are NaN or inf (rewards or values overflowed)")
     actions = torch.from_numpy(rollout.actions.reshape(steps * num_envs, -1))
-    with torch.no_grad():
-        mean_old, log_std_old = policy(observations)
-        logp_old = gaussian_log_prob(actions, mean_old, log_std_old)
     advantages32 = flat_advantages.astype(np.float32)
     plane = EpochBatch(
         epoch=epoch,
@@ -113,9 +110,6 @@ def prepare_batch(
         observations=observations,
         actions=actions,
         advantages=torch.from_numpy(advantages32),
-        logp_old=logp_old,
-        mean_old=mean_old,
-        log_std_old=log_std_old.detach().clone(),
     )
     return TrainingBatch(
         policy=policy_batch,

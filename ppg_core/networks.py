@@ -60,8 +60,8 @@ class Actor:
     needs no autograd, and a torch module call on one observation costs tens of
     microseconds of dispatch against a few for numpy, once per env and step. The actions
     agree with the torch module to float32 rounding (tests/test_networks.py); pi_old's
-    log-probabilities are computed afterwards by the torch module on the whole batch, so d
-    is exactly 0 at iteration 0 all the same.
+    log-probabilities are the torch module's own, from iteration 0's forward pass on the
+    whole batch, so d is exactly 0 at iteration 0 all the same.
     """
 
     layers: tuple[tuple[np.ndarray, np.ndarray, bool], ...]

@@ -1,7 +1,10 @@
 """The policy iterations of one epoch (Algorithm 1, lines 7-13), shared by the trainer and the what-if lab.
 
 The same function runs a live epoch and re-runs a saved one, so a re-run with the run's own
-settings reproduces the recorded snapshots exactly.
+settings reproduces the recorded snapshots (exactly on the machine that ran it, to float
+rounding on another). pi_old's log-probabilities, means and std are taken from the first
+iteration's own forward pass, where theta = theta_old (line 3): d is exactly 0 at
+iteration 0 on every machine, whatever another machine stored.
 """
 
 from __future__ import annotations
@@ -23,7 +26,11 @@ from ppg_core.settings import Settings
 
 @dataclass(frozen=True)
 class PolicyBatch:
-    """What the policy iterations need of a roll-out (tensors, flattened samples)."""
+    """What the policy iterations need of a roll-out (tensors, flattened samples).
+
+    It holds no pi_old: the policy handed to :func:`policy_iterations` is at theta_old, and
+    its first forward pass is pi_old, evaluated on the machine that runs the iterations.
+    """
 
     observations: torch.Tensor
     """``[N, obs_dim]``"""
@@ -31,13 +38,6 @@ class PolicyBatch:
     """``[N, act_dim]``"""
     advantages: torch.Tensor
     """``[N]`` A-hat."""
-    logp_old: torch.Tensor
-    """``[N]`` log pi_old(a|s)."""
-    mean_old: torch.Tensor | None = None
-    """``[N, act_dim]`` the means under theta_old; None: the policy is still at theta_old, so
-    the first iteration's forward pass gives them (one forward pass fewer)."""
-    log_std_old: torch.Tensor | None = None
-    """``[act_dim]``; None as for ``mean_old``."""
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,10 @@ def policy_iterations(
 ) -> PolicyUpdate:
     """Up to ``settings.max_iterations`` steps of gradient ascent, a snapshot before each and one after the last.
 
+    ``policy`` must be at theta_old (Algorithm 1, line 3: pi_old <- pi before the roll-out):
+    iteration 0's forward pass defines pi_old's log-probabilities, means and std, so d is
+    exactly 0 there by construction, not by two computations happening to round alike.
+
     Before each step, the early stop (lines 9-11) ends the loop once k1 = mean(-d) exceeds
     ``settings.target_kl`` (never for an algorithm that does not stop early, never when the
     target is None).
@@ -91,16 +95,16 @@ def policy_iterations(
     iterations = settings.max_iterations
     target_kl = settings.target_kl if algo.stops_early else None
     first: PlaneStatistics | None = None
+    logp_old: torch.Tensor | None = None
     policy_old: PolicyAt | None = None
-    if batch.mean_old is not None and batch.log_std_old is not None:
-        policy_old = PolicyAt(batch.mean_old, batch.log_std_old)
     for iteration in range(iterations + 1):
         mean, log_std = policy(batch.observations)
         logp = gaussian_log_prob(batch.actions, mean, log_std)
-        terms = algo.terms(logp, batch.logp_old, batch.advantages, settings)
-        log_ratio = (logp - batch.logp_old).detach()
-        if policy_old is None:  # iteration 0 at theta_old: these are pi_old's
+        if logp_old is None or policy_old is None:  # iteration 0, theta = theta_old: this pass is pi_old
+            logp_old = logp.detach()
             policy_old = PolicyAt(mean.detach(), log_std.detach().clone())
+        terms = algo.terms(logp, logp_old, batch.advantages, settings)
+        log_ratio = (logp - logp_old).detach()
         stats = plane_statistics(
             advantages=batch.advantages,
             log_ratio=log_ratio,

@@ -296,7 +296,7 @@ class Trainer:
         steps = rollout.rewards.size
         self.env_steps += steps
         batch = prepare_batch(
-            rollout, self.policy, self.value, epoch=self.epoch, gamma=config.gamma, gae_lambda=config.gae_lambda
+            rollout, self.value, epoch=self.epoch, gamma=config.gamma, gae_lambda=config.gae_lambda
         )
 
         update = self._policy_iterations(batch)

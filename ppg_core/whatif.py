@@ -2,7 +2,9 @@
 
 A kept epoch (``batches/epoch_XXXXX.pt`` in a run folder) holds the roll-out batch,
 theta_old and the policy optimizer's state before the first step. Re-running it with the
-run's own settings reproduces the recorded snapshots exactly; with another algorithm,
+run's own settings reproduces the recorded snapshots (bit for bit on the machine that ran
+the epoch, to float rounding on another; iteration 0 has d exactly 0 on every machine,
+since pi_old is evaluated here, by the same forward pass as iteration 0); with another algorithm,
 other bounds, another target KL (or none) it shows what those would have done to the
 same samples.
 """
@@ -68,13 +70,10 @@ def rerun_epoch(kept: KeptEpoch, *, algo: AlgorithmName | None = None, **changes
     # place, which would make a second re-run of the same kept epoch start from the first's end.
     optimizer.load_state_dict(copy.deepcopy(state["policy_optimizer"]))
     set_learning_rate(optimizer, settings.pi_lr)
-    # The policy is at theta_old, so the first iteration's forward pass gives pi_old's means.
-    batch = PolicyBatch(
-        observations=state["observations"],
-        actions=state["actions"],
-        advantages=state["advantages"],
-        logp_old=state["logp_old"],
-    )
+    # The policy is at theta_old, so the first iteration's forward pass is pi_old, on this
+    # machine: the stored logp_old (another machine's rounding, perhaps) is not read, and
+    # iteration 0 has d exactly 0 wherever the epoch is re-run.
+    batch = PolicyBatch(observations=state["observations"], actions=state["actions"], advantages=state["advantages"])
     snapshots: list[Snapshot] = []
     policy_iterations(
         policy, optimizer, batch, algo=algorithm(algo or kept.algo), settings=settings, on_snapshot=snapshots.append

@@ -96,6 +96,25 @@ def test_iteration_0_every_point_on_the_axis_nothing_clipped(demo: DemoBatch, bo
     assert np.array_equal(gradient, demo.advantages)
 
 
+def test_iteration_0_is_on_the_axis_whatever_machine_stored_the_batch(tmp_path) -> None:
+    """The bundled batch was recorded on one CPU; another evaluates pi_old with other rounding.
+
+    Its stored log pi_old, moved by one float32 ulp (as another CPU's kernels may round), must
+    not move a single point off the axis: pi_old is evaluated by the re-run itself, by the same
+    forward pass as iteration 0 (theta = theta_old, Algorithm 1 line 3).
+    """
+    state = torch.load(DEMO_BATCH_PATH, weights_only=True)
+    stored = state["logp_old"].numpy()
+    state["logp_old"] = torch.from_numpy(np.nextafter(stored, np.float32(np.inf)))
+    assert np.all(state["logp_old"].numpy() != stored)
+    path = tmp_path / "epoch_00002.pt"
+    torch.save(state, path)
+    perturbed = load_demo_batch(path)
+    view = lesson_by_key("iteration-0").view(perturbed, **PAPER_BOUNDS)
+    assert view.counts.axis == view.counts.total == perturbed.samples == 4000
+    assert np.all(view.log_ratio == 0.0)
+
+
 def test_ppg_s_first_step_is_the_vpg_step(demo: DemoBatch) -> None:
     vpg = demo.run("vpg", **PAPER_BOUNDS, target_kl=None, max_iterations=1)
     ppg = demo.run("ppg", **PAPER_BOUNDS, target_kl=None)

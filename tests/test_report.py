@@ -101,3 +101,19 @@ def test_the_iqm_ci_comes_from_rliable_where_it_imports(grid_dir: Path) -> None:
         "The IQM's 95% CIs come from rliable's get_interval_estimates"
         in (grid_dir / "report" / "report.md").read_text()
     )
+
+
+def test_report_names_the_folder_as_typed_and_no_path_of_this_machine(grid_dir: Path) -> None:
+    """A report is read elsewhere: the grid's command as the user typed it, every path relative to it."""
+    from app.experiments.manifest import load_manifest
+    from app.experiments.report import write_report
+
+    manifest = load_manifest(grid_dir, what="report")
+    manifest.commands.append(f"ppg-viz grid --envs {ENV} --algos ppg ppo --seeds 1-2 --out grids/tiny")
+    try:
+        text = write_report(grid_dir, manifest).read_text()
+    finally:
+        assert report(ReportCommand(grid_dir=grid_dir)) == 0  # the fixture's report, as the other tests read it
+    assert str(grid_dir.parent) not in text, "an absolute path of the machine that wrote the report"
+    assert "ppg-viz eval grids/tiny/runs/*/*/s*\nppg-viz report grids/tiny\n" in text
+    assert "ppg-viz replay grids/tiny/report/grid.rrd" in text

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shlex
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -193,10 +194,26 @@ def missing_notes(manifest: Manifest, runs: dict[RunKey, RunData]) -> list[str]:
         elif entry.state != "done":
             notes.append(f"{key.name}: {entry.state}, {len(run.progress)} epochs so far; curves show what is there")
         elif run.episodes is None:
-            notes.append(
-                f"{key.name}: not evaluated (ppg-viz eval {key.run_dir(Path('GRID_DIR'))}); left out of the table"
-            )
+            notes.append(f"{key.name}: not evaluated (ppg-viz eval {key.run_dir(Path('GRID_DIR'))}); left out of the table")
     return notes
+
+
+def grid_folder_as_typed(manifest: Manifest, grid_dir: Path) -> str:
+    """The grid folder as the user typed it: the ``--out`` of the grid's first command line.
+
+    A report is read on other machines than the one that wrote it, so it names the folder as
+    the command that made it did (relative, if that is how it was typed), and every other path
+    relative to that folder. A manifest with no recorded command falls back to the folder
+    ``report`` was given.
+    """
+    for command in manifest.commands:
+        words = shlex.split(command)
+        for index, word in enumerate(words):
+            if word == "--out" and index + 1 < len(words):
+                return words[index + 1]
+            if word.startswith("--out="):
+                return word.removeprefix("--out=")
+    return str(grid_dir)
 
 
 def write_report(grid_dir: Path, manifest: Manifest) -> Path:
@@ -223,11 +240,14 @@ def write_report(grid_dir: Path, manifest: Manifest) -> Path:
         notes.append(
             "Fig. 3 (VPG with n iterations) is missing: it needs a grid with --algos vpg ppg-nclip --target-kl None"
         )
-    commands = "\n".join(manifest.commands) or "(not recorded)"
+    # The commands as typed (the manifest keeps each grid command line), then eval and report
+    # on the same folder: no path of the machine that wrote the report unless the user typed it.
+    grid = grid_folder_as_typed(manifest, grid_dir)
+    commands = "\n".join([*manifest.commands, f"ppg-viz eval {grid}/runs/*/*/s*", f"ppg-viz report {grid}"])
     text = (
-        f"# Report of the grid {grid_dir.name}\n\n"
+        f"# Report of the grid {grid_dir.resolve().name}\n\n"
         f"Envs {', '.join(spec.envs)}; algos {', '.join(spec.algos)}; seeds {', '.join(map(str, spec.seeds))}.\n\n"
-        f"## Commands that produced it\n\n```\n{commands}\nppg-viz eval {grid_dir}/runs/*/*/s*\nppg-viz report {grid_dir}\n```\n\n"
+        f"## Commands that produced it\n\n```\n{commands}\n```\n\n"
         "## Table 1: trained model evaluations\n\n"
         "Return: mean ± std over all evaluated episodes of all seeds (stochastic policy); entropy: mean ± std over the "
         "seeds' models, per action dimension. The paper's cells are from its Table 1 (MuJoCo rows are -v2 envs at 20M "
@@ -235,9 +255,8 @@ def write_report(grid_dir: Path, manifest: Manifest) -> Path:
         f"The IQM's 95% CIs come from {CI_ESTIMATOR}.\n\n{table}\n"
         "## Figures\n\n"
         + "".join(f"### {caption}\n\n![{caption}]({path.name})\n\n" for path, caption in figures)
-        + "## The curves in rerun\n\n`ppg-viz replay "
-        + str(out / "grid.rrd")
-        + "`: every run under runs/<env>/<algo>/s<seed>/{return,entropy,kl}, one view per env and metric.\n\n"
+        + f"## The curves in rerun\n\n`report/grid.rrd` in the grid folder (`ppg-viz replay {grid}/report/grid.rrd`): "
+        + "every run under runs/<env>/<algo>/s<seed>/{return,entropy,kl}, one view per env and metric.\n\n"
         + "## Missing\n\n"
         + ("".join(f"- {note}\n" for note in notes) if notes else "Nothing: every run is done and evaluated.\n")
     )

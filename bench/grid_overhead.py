@@ -6,7 +6,7 @@ with that run only, one CPU per run (the same: num_workers 1, torch_threads 1). 
 back to back, alternating order.
 Printed per repeat: the run's training wall time (the last ``Time`` of its timing.csv) and the
 process's end-to-end wall time (Ray's start-up included), and the ratio grid / alone.
-Target (issue 12): the run's wall time inside the grid at most 5% above the lone run's.
+Target: the run's wall time inside the grid at most 5% above the lone run's.
 
     .venv/bin/python bench/grid_overhead.py --env HopperBulletEnv-v0 --epochs 5 --repeats 2
 """

@@ -28,9 +28,8 @@ the page cannot tell the two apart), and drawing (from there to the last canvas 
 "updates" counts the plot-data messages after the action: a drag whose stale values are
 still computed and drawn after the release shows more than one.
 The last line is the last measurement's ``end to end: X.XX s`` (the lab's when it runs).
-``--server-threads 1`` runs the served commands with one torch thread, to compare.
-See docs/benchmarks.md for the figures. About 400 lines: the three measurements share
-the page probe, the serving and the report, which would otherwise be copied per file.
+``--server-threads 2`` runs the served commands with two torch threads (their default is
+one), to compare. See docs/benchmarks.md for the figures.
 """
 
 from __future__ import annotations

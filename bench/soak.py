@@ -23,8 +23,7 @@ the growth, and checks the targets: the trainer and each env worker grow by at m
 ``--max-growth-percent``; the rerun server never exceeds the ``--server-memory-limit``
 ppg-viz gave it (read from the server's own command line). Exit code 0: every target met;
 1: a target missed or the run failed; 2: bad input. See docs/benchmarks.md for the
-figures. About 410 lines: the process tree walk, the sampler, the browser and the summary
-serve this benchmark only.
+figures.
 """
 
 from __future__ import annotations

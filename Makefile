@@ -1,4 +1,5 @@
-# Two commands: `make train` sets up and trains PPG on AntBulletEnv-v0; `make test` sets up and runs ruff, mypy and the tests.
+# `make train` sets up and trains PPG on AntBulletEnv-v0; `make test` sets up and runs ruff, mypy and the tests;
+# `make bench` runs the benchmarks of docs/benchmarks.md.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -29,6 +30,28 @@ test: setup chromium
 	$(BIN)/mypy
 	$(BIN)/pytest
 
-bench: setup
-	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0
-	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --robot-every 2
+# `make bench` runs the command of every table in docs/benchmarks.md, in its order. Lab latency,
+# replay and recording size read RUN, a 1M-step HopperBulletEnv-v0 run trained once (its run.rrd
+# is removed again when the training fails, so the next `make bench` trains it anew).
+RUN := bench/out/hopper-1m
+
+$(RUN)/run.rrd: | setup
+	rm -rf $(RUN)
+	$(BIN)/ppg-viz train --env HopperBulletEnv-v0 --total-steps 1000000 --no-viewer --no-control-room --no-open --out $(RUN) || { rm -f $@; exit 1; }
+
+bench: setup chromium $(RUN)/run.rrd
+	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 5 --torch-threads 1
+	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 5 --torch-threads 2
+	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 5 --torch-threads 1
+	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 5 --torch-threads 2
+	$(BIN)/python bench/grid_overhead.py --env HopperBulletEnv-v0 --epochs 5 --repeats 3
+	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 10 --rounds 2
+	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 6 --rounds 2 --robot-every 2
+	$(BIN)/python bench/whatif.py
+	$(BIN)/python bench/whatif.py --env AntBulletEnv-v0
+	$(BIN)/python bench/lab_latency.py --run-dir $(RUN) --rrd $(RUN)/run.rrd
+	$(BIN)/python bench/lab_latency.py --run-dir $(RUN) --server-threads 2
+	rm -rf bench/out/soak
+	$(BIN)/python bench/soak.py --out bench/out/soak
+	$(BIN)/python bench/learning.py --envs InvertedPendulumBulletEnv-v0 HopperBulletEnv-v0 --algos ppg ppo vpg --seeds 10000 10001 --total-steps 40000
+	$(BIN)/python bench/rrd_budget.py --run-dir $(RUN)

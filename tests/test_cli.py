@@ -111,7 +111,8 @@ def test_sigkill_then_resume_loses_at_most_the_epoch_in_flight(tmp_path: Path) -
 
 
 def test_same_seed_same_num_envs_gives_identical_progress(tmp_path: Path) -> None:
-    # Two worker processes answer in any order; the file must not depend on it.
+    # Two worker processes answer in any order; the file must not depend on it. Exact on any CPU:
+    # both runs are on this machine, and the same seed makes the same operations in the same order.
     runs = []
     for name in ("a", "b"):
         out = tmp_path / name

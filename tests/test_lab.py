@@ -52,6 +52,7 @@ def test_the_recorded_side_is_the_record_exactly_and_is_drawn(lab_run) -> None:
     recorded = [record for record in recorder.iterations if record.epoch == 1]
     assert lab.recorded is not None and len(lab.recorded.snapshots) == len(recorded)
     for snapshot, record in zip(lab.recorded.snapshots, recorded, strict=True):
+        # Exact on any CPU: the run and the re-run are both on this machine (see test_whatif.py).
         assert np.array_equal(snapshot.log_ratio.numpy(), record.log_ratio) and snapshot.stats == record.stats
     lab.iteration_input.value = len(recorded) - 1
     lab.show()

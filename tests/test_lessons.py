@@ -3,6 +3,12 @@
 Each test pins something a lesson's text or caption says, computed independently of the
 lesson engine where it can be (gradients by autograd through the paper's objectives, clip
 sets from the raw coordinates), so a wrong lesson fails here rather than teaching it.
+
+No test compares with a number computed on another machine: the batch's stored pi_old
+log-probabilities are not read (every re-run evaluates theta_old here), and where two re-runs
+are compared exactly, they are computed on this machine from the same tensors, so a CPU's
+rounding applies to both alike. Counts are asserted as relations (more clipped under tighter
+bounds, both rules clip only Q1 and Q3), never as one machine's figures.
 """
 
 from __future__ import annotations

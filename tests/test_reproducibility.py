@@ -3,6 +3,13 @@
 The README's reproducibility statement: results depend on ``--num-envs``, not on
 ``--num-workers``. Each env acts on its own observation row (:meth:`ppg_core.networks.Actor.act`),
 so how the envs are grouped over worker processes cannot round the actions differently.
+
+Why equality, and why it holds on any CPU: the runs compared are on one machine, in one
+process's torch and numpy, with one torch thread, and every float operation takes the same
+operands in the same order whatever the worker count (each env's action from its own row,
+the batch assembled time-major, the same full-batch tensors for the updates). A CPU decides
+how its kernels round, not whether two identical computations round alike. Nothing here is
+compared with numbers from another machine.
 """
 
 from __future__ import annotations

@@ -31,6 +31,9 @@ def test_kept_epochs_follow_the_budget(kept_run) -> None:
 
 @pytest.mark.parametrize("epoch", [0, 2])
 def test_rerun_with_the_runs_own_settings_reproduces_the_snapshots_exactly(kept_run, epoch: int) -> None:
+    # Exact on any CPU: the run and its re-run are on this machine, one torch thread, and the
+    # re-run repeats the run's computation (same tensors, same functions, same order). A kept
+    # epoch from another machine reproduces its record to float rounding only.
     run_dir, recorder = kept_run
     recorded = [record for record in recorder.iterations if record.epoch == epoch]
     kept = load_kept_epoch(run_dir / "batches" / f"epoch_{epoch:05d}.pt")

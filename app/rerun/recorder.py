@@ -44,24 +44,35 @@ P = ParamSpec("P")
 SCHEMA_VERSION = 2
 APPLICATION_ID = "ppg_viz"
 
-SCALAR_PATHS = (
-    "objective/pos",
-    "objective/neg",
-    "objective/all",
-    "kl/k1",
-    "kl/k3",
-    "kl/mean_d",
-    "kl/exact",
-    "kl/exact_reverse",
-    "entropy",
-    "counts/q1",
-    "counts/q2",
-    "counts/q3",
-    "counts/q4",
-    "counts/axis",
-    "counts/clip_upper",
-    "counts/clip_lower",
-)
+def snapshot_scalars(record: IterationRecord, rule: ClipRule) -> dict[str, float]:
+    """Every scalar entity of one snapshot, each path written beside the value it holds.
+
+    docs/recording.md names these paths; ``rule`` is the run's own clip rule, whose clipped
+    counts are ``counts/clip_*``. The early-stop target is drawn beside the KL estimators
+    (NaN: no early stop).
+    """
+    stats, counts = record.stats, record.stats.counts
+    clip_upper, clip_lower = counts.clipped(rule)
+    target_kl = record.settings.target_kl
+    return {
+        "objective/pos": stats.objective_pos,
+        "objective/neg": stats.objective_neg,
+        "objective/all": stats.objective,
+        "kl/k1": stats.kl_k1,
+        "kl/k3": stats.kl_k3,
+        "kl/mean_d": stats.mean_d,
+        "kl/exact": stats.kl_exact,
+        "kl/exact_reverse": stats.kl_exact_reverse,
+        "kl/target": math.nan if target_kl is None else target_kl,
+        "entropy": stats.entropy,
+        "counts/q1": counts.q1,
+        "counts/q2": counts.q2,
+        "counts/q3": counts.q3,
+        "counts/q4": counts.q4,
+        "counts/axis": counts.axis,
+        "counts/clip_upper": clip_upper,
+        "counts/clip_lower": clip_lower,
+    }
 
 
 class LiveLink(Protocol):
@@ -289,20 +300,10 @@ class RerunRecorder(BaseObserver):
         last = records[-1]
         self._last_update, self._last_env_steps = last.update, last.env_steps
         times = time_columns(records)
-        own = self._rule
-        columns: dict[str, list[float]] = {path: [] for path in SCALAR_PATHS}
+        columns: dict[str, list[float]] = {}
         for record in records:
-            stats, counts = record.stats, record.stats.counts
-            upper, lower = counts.clipped(own)
-            values: tuple[float, ...] = (
-                stats.objective_pos, stats.objective_neg, stats.objective, stats.kl_k1, stats.kl_k3, stats.mean_d,
-                stats.kl_exact, stats.kl_exact_reverse, stats.entropy,
-                counts.q1, counts.q2, counts.q3, counts.q4, counts.axis, upper, lower,
-            )  # fmt: skip
-            for path, value in zip(SCALAR_PATHS, values, strict=True):
-                columns[path].append(float(value))
-        # The early-stop target, drawn as a line beside the KL estimators (NaN: no early stop).
-        columns["kl/target"] = [math.nan if r.settings.target_kl is None else r.settings.target_kl for r in records]
+            for path, value in snapshot_scalars(record, self._rule).items():
+                columns.setdefault(path, []).append(float(value))
         for stream in self._streams():
             for path, column in columns.items():
                 stream.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=column))

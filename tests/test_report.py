@@ -117,3 +117,18 @@ def test_report_names_the_folder_as_typed_and_no_path_of_this_machine(grid_dir: 
     assert str(grid_dir.parent) not in text, "an absolute path of the machine that wrote the report"
     assert "ppg-viz eval grids/tiny/runs/*/*/s*\nppg-viz report grids/tiny\n" in text
     assert "ppg-viz replay grids/tiny/report/grid.rrd" in text
+
+
+def test_the_ci_warns_about_no_librarys_deprecations() -> None:
+    """``ppg-viz report`` prints its report's path, not arch's notice to rliable about random_state."""
+    import warnings
+
+    from app.experiments.report import iqm_ci
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        low, high = iqm_ci(np.array([[1.0], [2.0], [4.0]]), reps=50)
+    assert low <= high
+    assert not [w for w in caught if issubclass(w.category, FutureWarning | DeprecationWarning)], [
+        str(w.message) for w in caught
+    ]

@@ -14,6 +14,7 @@ import csv
 import json
 import math
 import shlex
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,12 +71,16 @@ def iqm_ci(seed_means: np.ndarray, *, reps: int = BOOTSTRAP_REPS, seed: int = 0)
     """95% CI of the IQM of ``seed_means [seeds, 1]``: rliable's own bootstrap where it imports."""
     if get_interval_estimates is None:
         return stratified_bootstrap_ci(seed_means, aggregate_iqm, reps=reps, seed=seed)
-    _, intervals = get_interval_estimates(
-        {"run": seed_means},
-        lambda scores: np.array([aggregate_iqm(scores)]),
-        reps=reps,
-        random_state=np.random.RandomState(seed),
-    )
+    with warnings.catch_warnings():
+        # rliable 1.2 hands arch's bootstrap a random_state, which arch 7 still honours and
+        # warns about on every call: a notice to rliable, not to the user reading the report.
+        warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+        _, intervals = get_interval_estimates(
+            {"run": seed_means},
+            lambda scores: np.array([aggregate_iqm(scores)]),
+            reps=reps,
+            random_state=np.random.RandomState(seed),
+        )
     low, high = intervals["run"][:, 0]
     return float(low), float(high)
 

@@ -77,7 +77,7 @@ def _make_render_env(env_id: str, width: int, height: int, max_episode_steps: in
     return env
 
 
-def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, hidden_sizes: tuple[int, ...],
+def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, policy_spec: dict[str, Any],
                    obs_dim: int, act_dim: int, frames: int, width: int, height: int, max_episode_steps: int) -> None:  # fmt: skip
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless OpenGL for MuJoCo; osmesa fails here
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the trainer's to handle; it stops us
@@ -86,7 +86,7 @@ def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, hidden
     import torch
 
     from ppg_core.envs import quiet_native_output
-    from ppg_core.networks import GaussianPolicy
+    from ppg_core.networks import PolicySpec, build_policy
     from ppg_core.sim import probe_for
 
     torch.set_num_threads(1)
@@ -96,7 +96,7 @@ def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, hidden
     probe = probe_for(env)
     shapes = probe.shapes() if probe is not None else []
     seconds_per_frame = float(getattr(env.unwrapped, "dt", 1 / 60))
-    policy = GaussianPolicy(obs_dim, act_dim, hidden_sizes, -0.5)
+    policy = build_policy(PolicySpec.of_state({"policy_spec": policy_spec}), obs_dim, act_dim)
     while True:
         request: ClipRequest | None = requests.get()
         if request is None:
@@ -177,14 +177,17 @@ class RobotRenderer(BaseObserver):
         # renderer would otherwise keep the trainer from exiting).
         self._requests.cancel_join_thread()
         self._frames.cancel_join_thread()
-        hidden = tuple(info.config["hidden_sizes"])
+        from ppg_core.config import TrainConfig
+
+        # The run's network, as its config names it (plain values: they cross to a spawned process).
+        policy_spec = TrainConfig.from_dict(info.config).policy_spec.as_dict()
         self._process = context.Process(
             target=_render_worker,
             args=(
                 self._requests,
                 self._frames,
                 info.env_id,
-                hidden,
+                policy_spec,
                 info.obs_dim,
                 info.act_dim,
                 self.frames,

@@ -1,11 +1,17 @@
 """Training throughput against raw simulator stepping, measured side by side in one run.
 
     python bench/throughput.py --env AntBulletEnv-v0 --epochs 3
+    python bench/throughput.py --env AntBulletEnv-v0 --epochs 5 --compare-actors   # numpy against torch acting
 
 Prints steps/s of (1) random actions in one env in this process, (2) our training at the
 paper's settings with one env, (3) with the default number of envs and workers, and the
 ratios of (2) and (3) to (1). Raw stepping is measured between the training runs too and
 averaged, since these machines are noisy.
+
+With ``--compare-actors`` it times instead the two ways the roll-out can act, in alternating
+runs of the default set-up: the numpy copy of the policy's layers (what an MLP policy uses)
+and the torch module itself under ``torch.inference_mode()`` (what any other policy uses),
+and prints their ratio.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from pathlib import Path
 
 import tyro
 
+from ppg_core import networks
 from ppg_core.algorithms import AlgorithmName
 from ppg_core.config import TrainConfig
 from ppg_core.envs import make_env, quiet_native_output
@@ -35,6 +42,10 @@ class Options:
     """Random-action steps per raw-stepping measurement."""
     torch_threads: int = 1
     """--torch-threads of the training runs (run 1 and 2 one after the other to compare)."""
+    compare_actors: bool = False
+    """Time numpy acting against torch-module acting (alternating runs) instead."""
+    rounds: int = 2
+    """Pairs of runs for --compare-actors."""
 
 
 def raw_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
@@ -65,7 +76,30 @@ def training_steps_per_second(config: TrainConfig) -> float:
     return len(measured) * config.steps_per_epoch / seconds
 
 
+def compare_actors(args: Options) -> None:
+    """Default-config training with the roll-out acting in numpy, then through the torch module, alternated."""
+    config = TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, torch_threads=args.torch_threads)
+    numpy_layers = networks._numpy_layers
+    rates: dict[str, list[float]] = {"numpy": [], "torch": []}
+    for _ in range(args.rounds):
+        for arm in ("numpy", "torch"):
+            # The torch arm: no policy is numpy-evaluable, so Actor.of takes the module path.
+            networks._numpy_layers = numpy_layers if arm == "numpy" else (lambda _net: None)  # type: ignore[assignment]
+            try:
+                rates[arm].append(training_steps_per_second(config))
+            finally:
+                networks._numpy_layers = numpy_layers
+    numpy_rate, torch_rate = (sum(values) / len(values) for values in (rates["numpy"], rates["torch"]))
+    print(f"env {args.env}, {config.num_envs} envs on {config.workers} workers, {args.epochs} epochs (first skipped)")
+    for arm, values in rates.items():
+        print(f"acting in {arm:5s}: {sum(values) / len(values):8.0f} steps/s  (runs: {', '.join(f'{v:.0f}' for v in values)})")
+    print(f"torch / numpy: {torch_rate / numpy_rate:.3f}")
+
+
 def main(args: Options) -> None:
+    if args.compare_actors:
+        compare_actors(args)
+        return
     raws = [raw_steps_per_second(args.env, args.raw_steps)]
     threads = args.torch_threads
     single = training_steps_per_second(

@@ -22,7 +22,7 @@ import tyro
 
 from ppg_core.algorithms import algorithm
 from ppg_core.config import TrainConfig
-from ppg_core.networks import GaussianPolicy, adam
+from ppg_core.networks import PolicySpec, adam, build_policy
 from ppg_core.objectives import gaussian_log_prob
 from ppg_core.trainer import Trainer
 from ppg_core.whatif import KeptEpoch, load_kept_epoch, rerun_epoch
@@ -45,7 +45,7 @@ class Options:
 def bare_loop(kept: KeptEpoch, iterations: int) -> float:
     """Seconds for ``iterations`` plain PPG steps from theta_old: no snapshots, no statistics."""
     state = kept.state
-    policy = GaussianPolicy(state["obs_dim"], state["act_dim"], tuple(state["hidden_sizes"]), -0.5)
+    policy = build_policy(PolicySpec.of_state(state), state["obs_dim"], state["act_dim"])
     policy.load_state_dict(state["policy"])
     optimizer = adam(policy.parameters(), lr=kept.settings.pi_lr)
     objective = algorithm("ppg")

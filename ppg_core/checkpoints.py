@@ -74,6 +74,7 @@ def checkpoint_state(config: TrainConfig, progress: Progress, learners: Learners
         "update": progress.updates_done,
         "env_steps": progress.env_steps,
         "episodes_started": torch.from_numpy(started.copy()) if started is not None else None,
+        "policy_spec": config.policy_spec.as_dict(),
         "policy": learners.policy.state_dict(),
         "value": learners.value.state_dict(),
         "policy_optimizer": learners.policy_optimizer.state_dict(),
@@ -189,7 +190,8 @@ def kept_epoch_state(
         "algo": config.algo,
         "env": config.env,
         "settings": dataclasses.asdict(settings),
-        "hidden_sizes": list(config.hidden_sizes),
+        "hidden_sizes": list(config.hidden_sizes),  # for readers of files from before policy_spec
+        "policy_spec": config.policy_spec.as_dict(),
         "obs_dim": obs_dim,
         "act_dim": act_dim,
         "observations": batch.policy.observations,

@@ -12,9 +12,10 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 from ppg_core.algorithms import ALGORITHMS, AlgorithmName, algorithm
+from ppg_core.networks import Activation, PolicySpec
 from ppg_core.settings import ConfigError, KeepSchedule, Settings
 
 __all__ = ["ConfigError", "TrainConfig", "usable_cores"]
@@ -82,7 +83,10 @@ class TrainConfig:
     """Early stop: before each policy step, stop if mean(-d) (k1, Spinning Up's approx_kl) exceeds this (ppo, ppg, ppg-nclip, ppo-nclip; never vpg). The paper's D_MC^Target; no factor on top. None: never stop early."""
 
     hidden_sizes: tuple[int, ...] = (64, 64)
-    """Hidden layer widths of both the policy-mean and the value MLPs (tanh)."""
+    """Hidden layer widths of both the policy-mean and the value MLPs."""
+
+    activation: Activation = "tanh"
+    """Nonlinearity of both MLPs' hidden layers (the paper's: tanh)."""
 
     log_std_init: float = -0.5
     """Initial state-independent log std of the policy (std 0.607, entropy 0.919 per dimension)."""
@@ -139,6 +143,11 @@ class TrainConfig:
         )
 
     @property
+    def policy_spec(self) -> PolicySpec:
+        """The policy network this run builds (:func:`ppg_core.networks.build_policy`)."""
+        return PolicySpec(self.hidden_sizes, self.activation, self.log_std_init)
+
+    @property
     def batch_schedule(self) -> KeepSchedule:
         """The epochs whose batch the run folder keeps (batches/)."""
         return KeepSchedule(self.batch_first_epochs, self.batch_every_epochs)
@@ -189,6 +198,10 @@ class TrainConfig:
             (self.value_iterations < 0, f"--value-iterations must be >= 0, got {self.value_iterations}"),
             (not math.isfinite(self.vf_lr) or self.vf_lr <= 0, f"--vf-lr must be a positive number, got {self.vf_lr}"),
             (any(size <= 0 for size in self.hidden_sizes), f"--hidden-sizes must be positive, got {self.hidden_sizes}"),
+            (
+                self.activation not in get_args(Activation),
+                f"--activation must be one of {', '.join(get_args(Activation))}, got {self.activation!r}",
+            ),
             (self.robot_every < 0, f"--robot-every must be >= 0 (0: no robot clips), got {self.robot_every}"),
             (self.robot_frames <= 0, f"--robot-frames must be positive, got {self.robot_frames}"),
             (self.checkpoint_every <= 0, f"--checkpoint-every must be positive, got {self.checkpoint_every}"),

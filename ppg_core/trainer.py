@@ -34,7 +34,7 @@ from ppg_core.control import Control
 from ppg_core.diagnostics import PlaneStatistics
 from ppg_core.envs import DEFAULT_TOTAL_STEPS, env_family, env_spaces
 from ppg_core.epoch_batch import TrainingBatch, explained_variance, prepare_batch
-from ppg_core.networks import GaussianPolicy, ValueFunction, adam, set_learning_rate
+from ppg_core.networks import ValueFunction, adam, build_policy, set_learning_rate
 from ppg_core.policy_update import PolicyUpdate, Snapshot, as_numpy, policy_iterations
 from ppg_core.records import (
     EpochRecord,
@@ -101,8 +101,8 @@ class Trainer:
         self.obs_dim, self.act_dim = spaces.obs_dim, spaces.act_dim
 
         torch.manual_seed(config.seed)
-        self.policy = GaussianPolicy(self.obs_dim, self.act_dim, config.hidden_sizes, config.log_std_init)
-        self.value = ValueFunction(self.obs_dim, config.hidden_sizes)
+        self.policy = build_policy(config.policy_spec, self.obs_dim, self.act_dim)
+        self.value = ValueFunction(self.obs_dim, config.hidden_sizes, config.activation)
         self.policy_optimizer = adam(self.policy.parameters(), lr=config.pi_lr)
         self.value_optimizer = adam(self.value.parameters(), lr=config.vf_lr)
         self.settings = config.settings

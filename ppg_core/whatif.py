@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from ppg_core.algorithms import AlgorithmName, algorithm
-from ppg_core.networks import GaussianPolicy, adam, set_learning_rate
+from ppg_core.networks import PolicySpec, adam, build_policy, set_learning_rate
 from ppg_core.policy_update import PolicyBatch, Snapshot, policy_iterations
 from ppg_core.settings import ConfigError, Settings
 
@@ -63,7 +63,7 @@ def rerun_epoch(kept: KeptEpoch, *, algo: AlgorithmName | None = None, **changes
     """
     state = kept.state
     settings = dataclasses.replace(kept.settings, **changes).validate()
-    policy = GaussianPolicy(state["obs_dim"], state["act_dim"], tuple(state["hidden_sizes"]), -0.5)
+    policy = build_policy(PolicySpec.of_state(state), state["obs_dim"], state["act_dim"])
     policy.load_state_dict(state["policy"])
     optimizer = adam(policy.parameters(), lr=settings.pi_lr)
     # A copy: Adam's load_state_dict keeps the given tensors and step() updates them in

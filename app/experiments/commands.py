@@ -109,6 +109,10 @@ def _existing_manifest(grid_dir: Path, spec: GridSpec) -> Manifest | None:
         return None
     manifest = load_manifest(grid_dir, what="--out")
     saved, given = manifest.spec.to_dict(), spec.to_dict()
+    # A grid.json from an older ppg-viz lacks the train flags added since: those runs had the
+    # flag's default, so the same command still resumes them.
+    defaults = shared_train_fields(TrainConfig())
+    saved["train"] = {**{name: defaults[name] for name in given["train"] if name in defaults}, **saved["train"]}
     if saved != given:
         differences = [name for name in ("envs", "algos", "seeds") if saved[name] != given[name]]
         differences += [

@@ -48,7 +48,7 @@ def load_policy(run_dir: Path) -> tuple[Any, GaussianPolicy, int]:
     """``(TrainConfig, GaussianPolicy, epochs_done)`` from a run folder's ``checkpoints/last.pt``."""
     from ppg_core.config import ConfigError
     from ppg_core.envs import env_spaces
-    from ppg_core.networks import GaussianPolicy
+    from ppg_core.networks import build_policy
     from ppg_core.run_files import RunFiles
 
     if not run_dir.exists():
@@ -66,7 +66,7 @@ def load_policy(run_dir: Path) -> tuple[Any, GaussianPolicy, int]:
         # The run-folder reader words its errors for --resume; eval names itself instead.
         raise GridInputError(f"eval {run_dir}: {str(error).removeprefix(f'--resume {run_dir}: ')}") from None
     spaces = env_spaces(config.env)
-    policy = GaussianPolicy(spaces.obs_dim, spaces.act_dim, config.hidden_sizes, config.log_std_init)
+    policy = build_policy(config.policy_spec, spaces.obs_dim, spaces.act_dim)
     policy.load_state_dict(state["policy"])
     policy.eval()
     return config, policy, int(state["epochs_done"])

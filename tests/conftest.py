@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import contextlib
+import socket
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -82,3 +84,25 @@ gym.register("TestBrokenReward-v0", entry_point=BrokenAfter, kwargs={"what": "re
 @pytest.fixture
 def recorder() -> Recorder:
     return Recorder()
+
+
+def free_ports(count: int = 1) -> list[int]:
+    """``count`` different ports nothing listens on at 127.0.0.1 now, picked by the OS (bind to
+    port 0): a test never takes a fixed port another program or test may hold. All are bound at
+    once, so no two are the same."""
+    with contextlib.ExitStack() as stack:
+        probes = [stack.enter_context(socket.socket()) for _ in range(count)]
+        for probe in probes:
+            probe.bind(("127.0.0.1", 0))
+        return [probe.getsockname()[1] for probe in probes]
+
+
+def free_port() -> int:
+    """One port nothing listens on at 127.0.0.1 now (see :func:`free_ports`)."""
+    return free_ports(1)[0]
+
+
+def port_flags(*flags: str) -> list[str]:
+    """Each flag followed by a port free now: ``port_flags("--port", "--web-port")`` gives
+    ``["--port", "41233", "--web-port", "40117"]``."""
+    return [item for flag, port in zip(flags, free_ports(len(flags)), strict=True) for item in (flag, str(port))]

@@ -19,6 +19,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from .conftest import free_port, port_flags
+
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 CHROMIUM_FLAGS = [
     "--no-sandbox",
@@ -190,7 +192,8 @@ def assert_shows_the_plane(image: np.ndarray) -> None:
 def test_live_view_of_a_training_run(tmp_path: Path) -> None:
     process, url = start(
         "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "60", "--steps-per-epoch", "1000", "--num-envs", "2",
-        "--robot-every", "1", "--robot-frames", "20", "--no-open", "--out", str(tmp_path / "run"), "--port", "19876", "--web-port", "19090",
+        "--robot-every", "1", "--robot-frames", "20", "--no-open", "--out", str(tmp_path / "run"),
+        *port_flags("--port", "--web-port", "--control-port"),
     )  # fmt: skip
     try:
         image = screenshot_of_viewer(url, "live_view")
@@ -204,11 +207,12 @@ def test_replay_of_a_saved_file(tmp_path: Path) -> None:
     run = tmp_path / "run"
     done = subprocess.run(
         [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "2", "--steps-per-epoch", "400",
-         "--num-envs", "2", "--no-viewer", "--robot-every", "1", "--robot-frames", "10", "--out", str(run)],
+         "--num-envs", "2", "--no-viewer", "--robot-every", "1", "--robot-frames", "10", "--out", str(run),
+         *port_flags("--control-port")],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
-    process, url = start("replay", str(run / "run.rrd"), "--no-open", "--port", "29876", "--web-port", "29090")
+    process, url = start("replay", str(run / "run.rrd"), "--no-open", *port_flags("--port", "--web-port"))
     try:
         image = screenshot_of_viewer(url, "replay", then=select_points_and_read_the_panel)
     finally:
@@ -225,7 +229,7 @@ def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> Non
     process = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "400",
          "--steps-per-epoch", "400", "--num-envs", "2", "--no-viewer", "--robot-every", "1", "--robot-frames", "30",
-         "--control-port", "18181",
+         "--control-port", str(free_port()),
          "--out", str(tmp_path / "run")],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )  # fmt: skip
@@ -282,7 +286,7 @@ def test_lesson_page_teaches(tmp_path: Path) -> None:
     from playwright.sync_api import expect, sync_playwright
 
     process = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "demo", "--no-open", "--port", "18990"],
+        [sys.executable, "-m", "app.cli", "demo", "--no-open", "--port", str(free_port())],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )  # fmt: skip
     try:

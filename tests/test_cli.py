@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from .conftest import free_ports, port_flags
+
 FAST = [
     "--steps-per-epoch",
     "400",
@@ -27,7 +29,12 @@ ENV = ["--env", "InvertedPendulumBulletEnv-v0"]
 
 
 def ppg_viz(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=timeout)
+    """``ppg-viz ARGS``; a training run's control room on a free port (its default, 8080, may be
+    another program's)."""
+    ports = port_flags("--control-port") if args[:1] == ("train",) else []
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", *args, *ports], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def assert_bad_input(result: subprocess.CompletedProcess[str], *fragments: str) -> None:
@@ -85,8 +92,9 @@ def test_resume_checks_env_algo_and_checkpoint(tmp_path: Path) -> None:
 
 def test_sigkill_then_resume_loses_at_most_the_epoch_in_flight(tmp_path: Path) -> None:
     out = tmp_path / "run"
+    command = [sys.executable, "-m", "app.cli", "train", *ENV, *FAST, "--epochs", "200", "--out", str(out)]
     process = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "train", *ENV, *FAST, "--epochs", "200", "--out", str(out)],
+        [*command, *port_flags("--control-port")],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         start_new_session=True,
@@ -164,6 +172,7 @@ def test_the_rerun_servers_memory_limit_is_checked_and_given_to_the_server(tmp_p
     assert not out.exists()
     from app.rerun.viewer import RerunWebViewer
 
-    with RerunWebViewer.start(grpc_port=29876, web_port=29090, memory_limit="300MB") as viewer:
+    grpc_port, web_port = free_ports(2)
+    with RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port, memory_limit="300MB") as viewer:
         command_line = Path(f"/proc/{viewer.process.pid}/cmdline").read_bytes().split(b"\0")
         assert command_line[command_line.index(b"--server-memory-limit") + 1] == b"300MB"

@@ -14,7 +14,7 @@ from ppg_core.config import TrainConfig
 from ppg_core.control import Control
 from ppg_core.objectives import PointClass
 
-from .conftest import Recorder
+from .conftest import Recorder, free_port
 
 
 def test_starts_on_a_free_port_and_frees_it_on_stop() -> None:
@@ -34,7 +34,7 @@ def test_starts_on_a_free_port_and_frees_it_on_stop() -> None:
 def test_bad_values_are_refused_with_a_message_and_never_queued() -> None:
     control = Control()
     control.attach(TrainConfig().settings)
-    room = ControlRoom(control, port=18500)
+    room = ControlRoom(control, port=free_port())
     try:
         # Numeric inputs: what a browser sends is a number, NaN included; the validator words each refusal.
         cases = [("upper_input", -0.1, "u_b (--upper) must be > 0"), ("lower_input", 0.3, "l_b (--lower) must be < 0"),

@@ -13,10 +13,12 @@ from app.lessons.page import DemoRoom
 from app.serving import port_is_free, wait_for_port_free
 from ppg_core.objectives import plane_counts
 
+from .conftest import free_port
+
 
 @pytest.fixture(scope="module")
 def room():
-    room = DemoRoom(load_demo_batch(), port=18900)
+    room = DemoRoom(load_demo_batch(), port=free_port())
     try:
         assert room.wait_drawn(1)
         yield room

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import pytest
 
+from .conftest import port_flags
+
 FAST = [
     "--env",
     "InvertedPendulumBulletEnv-v0",
@@ -37,7 +39,12 @@ FAST = [
     "--no-robot",
 ]
 HEADLESS = ["--no-viewer", "--no-control-room", "--no-robot", "--no-open"]
-LIVE_PORTS = ["--port", "23876", "--web-port", "23090"]
+
+
+def live_ports() -> list[str]:
+    """Flags for the rerun server's gRPC and web ports and the control room's, free now (never
+    fixed ones, which another program or test may hold)."""
+    return port_flags("--port", "--web-port", "--control-port")
 
 
 def start_train(*args: str) -> subprocess.Popen[str]:
@@ -203,7 +210,9 @@ def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_
     tmp_path: Path,
 ) -> None:
     run_dir, epochs = tmp_path / "run", 12
-    process = start_logged(tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *LIVE_PORTS)
+    process = start_logged(
+        tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *live_ports()
+    )
     try:
         wait_for_epochs(process, run_dir, 2)
         (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
@@ -232,7 +241,9 @@ def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_
 @pytest.mark.slow
 def test_a_trainer_stalled_45_s_re_connects_its_live_stream_by_itself_and_says_so_once(tmp_path: Path) -> None:
     run_dir, epochs = tmp_path / "run", 12
-    process = start_logged(tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *LIVE_PORTS)
+    process = start_logged(
+        tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *live_ports()
+    )
     try:
         wait_for_epochs(process, run_dir, 2)
         os.kill(process.pid, signal.SIGSTOP)  # a laptop suspended mid-run; the rerun server goes on
@@ -300,7 +311,7 @@ def test_closing_every_browser_tab_leaves_training_running(tmp_path: Path) -> No
 
     run_dir = tmp_path / "run"
     with_room = [arg for arg in FAST if arg != "--no-control-room"]
-    process = start_logged(tmp_path, "--epochs", "1000", "--out", str(run_dir), *LIVE_PORTS, fast=with_room)
+    process = start_logged(tmp_path, "--epochs", "1000", "--out", str(run_dir), *live_ports(), fast=with_room)
     stdout = tmp_path / "stdout.txt"
     try:
         wait_until(lambda: "control room: " in stdout.read_text(), "the control room's address", process, 90)

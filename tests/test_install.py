@@ -20,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from .conftest import port_flags
+
 ROOT = Path(__file__).resolve().parent.parent
 CRASH = "terminate called"
 NOT_SOURCES = (".git", ".venv", "build", "runs", "test-artifacts", "*.egg-info", "__pycache__", ".*_cache")
@@ -78,7 +80,7 @@ def test_the_installed_package_is_the_wheel_not_the_checkout(installed: tuple[Pa
 def test_every_command_runs_and_exits_cleanly_from_the_install(installed: tuple[Path, Path]) -> None:
     listing = ppg_viz(installed, "demo", "--list")
     assert listing.returncode == 0 and listing.stdout.startswith("quadrants: "), listing.stderr
-    demo = ppg_viz(installed, "demo", "--no-open", "--serve-secs", "3", "--port", "18870")
+    demo = ppg_viz(installed, "demo", "--no-open", "--serve-secs", "3", *port_flags("--port"))
     assert demo.returncode == 0 and CRASH not in demo.stderr, demo.stderr
     assert "lessons: http://127.0.0.1:" in demo.stdout
     run = installed[1] / "run"
@@ -88,9 +90,9 @@ def test_every_command_runs_and_exits_cleanly_from_the_install(installed: tuple[
     assert train.returncode == 0 and CRASH not in train.stderr, train.stderr
     assert (run / "run.rrd").is_file() and (run / "progress.csv").is_file()
     replay = ppg_viz(installed, "replay", str(run / "run.rrd"), "--no-open", "--serve-secs", "1",
-                     "--port", "38876", "--web-port", "38090")  # fmt: skip
+                     *port_flags("--port", "--web-port"))  # fmt: skip
     assert replay.returncode == 0 and CRASH not in replay.stderr, replay.stderr
-    opened = ppg_viz(installed, "open", str(run), "--no-open", "--serve-secs", "2", "--port", "18871")
+    opened = ppg_viz(installed, "open", str(run), "--no-open", "--serve-secs", "2", *port_flags("--port"))
     assert opened.returncode == 0 and CRASH not in opened.stderr, opened.stderr
     bad = ppg_viz(installed, "replay", str(run / "missing.rrd"), "--no-open")
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "no such file" in bad.stderr

@@ -9,14 +9,13 @@ import numpy as np
 import pytest
 import viser
 
-from app.serving import next_free_port
 from app.viser.lab import NO_EPOCH, WhatIfLab, kept_epochs
 from app.viser.plane_plot import plane_columns
 from ppg_core.config import TrainConfig
 from ppg_core.objectives import PointClass
 from ppg_core.trainer import Trainer
 
-from .conftest import Recorder
+from .conftest import Recorder, free_port
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +26,7 @@ def lab_run(tmp_path_factory):
                          max_iterations=15, value_iterations=3, batch_first_epochs=2)  # fmt: skip
     Trainer(config, run_dir=run_dir, observers=[recorder]).run()
     with contextlib.redirect_stdout(io.StringIO()):
-        server = viser.ViserServer(host="127.0.0.1", port=next_free_port("127.0.0.1", 18600), verbose=False)
+        server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
         lab = WhatIfLab(server.gui, run_dir)
         lab.close()  # the lab loads the first kept epoch by itself: let that finish before the tests load others

@@ -12,6 +12,8 @@ import pytest
 from app.serving import wait_for_port_free
 from app.viser.open_run import RunBrowser
 
+from .conftest import free_port
+
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory) -> Path:
@@ -27,7 +29,7 @@ def finished_run(tmp_path_factory) -> Path:
 
 
 def test_browses_epochs_from_progress_and_the_recording(finished_run: Path) -> None:
-    browser = RunBrowser(finished_run, port=18960)
+    browser = RunBrowser(finished_run, port=free_port())
     try:
         assert browser.loaded.wait(60)
         assert browser.kept_plane_epochs() == [0, 1], "run.rrd keeps the clouds of the first 2 epochs"

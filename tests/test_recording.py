@@ -22,7 +22,7 @@ from ppg_core.records import QueuedObserver
 from ppg_core.settings import KeepSchedule
 from ppg_core.trainer import Trainer
 
-from .conftest import Recorder
+from .conftest import Recorder, port_flags
 
 N = 400
 REQUIRED = [
@@ -111,7 +111,7 @@ def test_killed_run_leaves_a_file_that_replays_to_its_last_epoch(tmp_path: Path)
     process = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--steps-per-epoch", "400",
          "--num-envs", "2", "--max-iterations", "5", "--value-iterations", "3", "--epochs", "500", "--no-viewer",
-         "--no-robot", "--out", str(out)],
+         "--no-robot", "--out", str(out), *port_flags("--control-port")],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
     )  # fmt: skip
     progress = out / "progress.csv"

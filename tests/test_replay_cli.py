@@ -14,6 +14,8 @@ from app.rerun.rrd import check_rrd
 from app.rerun.viewer import RerunWebViewer
 from app.serving import loopback_warning, port_is_free
 
+from .conftest import free_ports
+
 
 def ppg_viz(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=120)
@@ -46,10 +48,13 @@ def test_truncated_file_replays_what_it_can_and_says_what_was_cut(tmp_path: Path
     data = (run / "run.rrd").read_bytes()
     cut = tmp_path / "cut.rrd"
     cut.write_bytes(data[: len(data) * 2 // 3])
-    result = ppg_viz("replay", str(cut), "--no-open", "--serve-secs", "1", "--port", "39876", "--web-port", "39090")
+    grpc_port, web_port = free_ports(2)
+    result = ppg_viz(
+        "replay", str(cut), "--no-open", "--serve-secs", "1", "--port", str(grpc_port), "--web-port", str(web_port)
+    )
     assert result.returncode == 0, result.stderr
     assert "is cut after" in result.stderr and "replaying those" in result.stderr
-    assert "http://127.0.0.1:39090/" in result.stdout
+    assert f"http://127.0.0.1:{web_port}/" in result.stdout
 
 
 def test_taken_port_moves_to_the_next_free_one() -> None:

@@ -17,7 +17,7 @@ from ppg_core.objectives import PointClass
 from ppg_core.settings import KeepSchedule
 from ppg_core.trainer import Trainer
 
-from .conftest import Recorder
+from .conftest import Recorder, free_port
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,7 @@ def both_views(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("agree") / "run"
     recorder = RerunRecorder(run_dir / "run.rrd", budget=PlaneBudget(KeepSchedule(first_epochs=2, every_epochs=1)))
     seen = Recorder()
-    room = ControlRoom(Control(), port=18950)
+    room = ControlRoom(Control(), port=free_port())
     config = TrainConfig(env="InvertedPendulumBulletEnv-v0", epochs=2, steps_per_epoch=400, num_envs=2,
                          max_iterations=10, value_iterations=2, upper=0.05, lower=-0.05)  # fmt: skip
     try:

@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from app.experiments.commands import GridCommand, RunFlags, grid
+
+from .conftest import free_port, free_ports
 
 PPG_VIZ = str(Path(sys.executable).parent / "ppg-viz")
 
@@ -165,10 +171,92 @@ def test_a_run_whose_process_dies_is_retried_once_from_its_checkpoint(tmp_path: 
     assert re.findall(r"resumed at epoch (\d+)", (run_dir / "events.jsonl").read_text())
 
 
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
+def process_table() -> dict[int, tuple[int, int]]:
+    """Every live process now (zombies left out): pid -> (parent pid, start time in clock ticks;
+    a pid with its start time names one process, even once the pid is reused)."""
+    table = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()  # after "pid (comm)", which may hold spaces
+        except (OSError, IndexError):
+            continue  # ended meanwhile
+        if fields[0] != "Z":
+            table[int(stat.parent.name)] = (int(fields[1]), int(fields[19]))
+    return table
+
+
+def alive(processes: set[tuple[int, int]]) -> set[tuple[int, int]]:
+    """Those of ``processes`` (pid, start time) still running."""
+    return processes & {(pid, started) for pid, (_, started) in process_table().items()}
+
+
+def descendants(pid: int) -> set[tuple[int, int]]:
+    """(pid, start time) of every process below ``pid``, however deep."""
+    table = process_table()
+    found: set[tuple[int, int]] = set()
+    parents = {pid}
+    while parents:
+        children = {(child, started) for child, (parent, started) in table.items() if parent in parents}
+        children -= found
+        found |= children
+        parents = {child for child, _ in children}
+    return found
+
+
+HEAD_PORT_FLAGS = ("--node-manager-port", "--object-manager-port", "--dashboard-agent-listen-port",
+                   "--dashboard-agent-grpc-port", "--metrics-export-port", "--runtime-env-agent-port")  # fmt: skip
+"""The ports of a Ray head besides its GCS port. Not the client server's (10001): it needs
+``ray[client]``, which is not installed, and does not start without it; the worker ports are
+drawn from a range."""
+
+
+@contextlib.contextmanager
+def ray_head(tmp_path: Path, env: dict[str, str]) -> Iterator[int]:
+    """A Ray head of this test's own; yields its GCS port.
+
+    ``ray start --head --block`` leads a session of its own, on free ports (a fixed default, such
+    as the dashboard agent's 52365, may be held by another Ray on the machine)
+    and with a temp dir of its own (not /tmp/ray, whose ray_current_cluster a plain
+    ``ray.init()`` elsewhere would join). It is stopped by signalling that process group alone
+    (``ray stop`` would stop every Ray on the machine), then waited for until none of the
+    processes it started is left.
+    """
+    gcs, *others = free_ports(1 + len(HEAD_PORT_FLAGS))
+    port_flags = ["--port", str(gcs)]
+    for flag, port in zip(HEAD_PORT_FLAGS, others, strict=True):
+        port_flags += [flag, str(port)]
+    temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths must fit in 107 bytes
+    log = tmp_path / "ray-head.log"
+    with open(log, "w") as output:
+        head = subprocess.Popen(
+            [str(Path(sys.executable).parent / "ray"), "start", "--head", "--block", *port_flags, "--num-cpus", "2",
+             "--include-dashboard", "false", "--temp-dir", temp_dir],
+            stdout=output, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+        )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while "--block" not in log.read_text():  # printed once the head is up
+            assert head.poll() is None, f"ray start --head failed:\n{log.read_text()[-3000:]}"
+            assert time.monotonic() < deadline, f"no Ray head within 120 s:\n{log.read_text()[-3000:]}"
+            time.sleep(0.2)
+        yield gcs
+    finally:
+        started = descendants(head.pid)
+        with contextlib.suppress(ProcessLookupError):  # a head that failed may have left no group
+            os.killpg(head.pid, signal.SIGTERM)  # the group the head leads, and nothing else
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait(timeout=30)
+        deadline = time.monotonic() + 60
+        while (left := alive(started)) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        for pid, _ in left:  # only processes this head started (pid and start time both match)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        shutil.rmtree(temp_dir, ignore_errors=True)
+    assert not left, f"{len(left)} process(es) of the Ray head outlived it by 60 s: {sorted(left)}"
 
 
 @pytest.mark.slow
@@ -177,14 +265,10 @@ def test_tiny_grid_on_a_ray_cluster_joined_with_address(tmp_path: Path) -> None:
     RAY_AUTH_MODE=token and RAY_AUTH_TOKEN (as the README tells) the grid runs on the cluster."""
     import secrets
 
-    port = free_port()
-    ray_bin = str(Path(sys.executable).parent / "ray")
     token = secrets.token_hex(32)
     plain = {k: v for k, v in os.environ.items() if k not in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_ADDRESS")}
     with_token = {**plain, "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0", "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token}
-    subprocess.run([ray_bin, "start", "--head", "--port", str(port), "--num-cpus", "2", "--include-dashboard", "false"],
-                   check=True, capture_output=True, timeout=120, env=with_token)  # fmt: skip
-    try:
+    with ray_head(tmp_path, with_token) as port:
         out = tmp_path / "grid"
         address = ["--address", f"127.0.0.1:{port}"]
         refused = subprocess.run(grid_args(out, *address), capture_output=True, text=True, timeout=120, env=plain)
@@ -196,8 +280,6 @@ def test_tiny_grid_on_a_ray_cluster_joined_with_address(tmp_path: Path) -> None:
         assert result.returncode == 0, result.stderr
         assert_complete(out, 2)
         assert not list(out.glob(".probe-*")), "the storage probe cleans up after itself"
-    finally:
-        subprocess.run([ray_bin, "stop"], capture_output=True, timeout=120, env=with_token)
 
 
 def bad(tmp_path: Path, capsys: pytest.CaptureFixture[str], **changes: object) -> str:

@@ -208,7 +208,13 @@ class RunFiles:
 
     def truncate_to(self, epochs_done: int) -> None:
         """Drop rows of epochs after the last checkpoint (a kill between CSV and checkpoint),
-        and any partial last row a crash of the machine can leave despite the whole writes."""
+        and any partial last row a crash of the machine can leave despite the whole writes.
+
+        events.jsonl loses the events the resumed run writes again: those of the epochs it
+        redoes (:data:`REDONE_EVENT_KINDS` of epoch ``epochs_done`` on). What happened to the
+        run rather than in an epoch's work (resumes, a worker's death, a lost live view, a
+        NaN guard) is not redone, so it stays.
+        """
         for name, columns in (("progress.csv", PROGRESS_COLUMNS), ("timing.csv", TIMING_COLUMNS)):
             path = self.run_dir / name
             if not path.exists():
@@ -225,8 +231,11 @@ class RunFiles:
         events = self.run_dir / "events.jsonl"
         if events.exists():
             data = events.read_bytes()
-            if _whole_lines(data) != data:
-                self._write_atomically(events, _whole_lines(data))
+            kept_events = b"".join(
+                line for line in _whole_lines(data).splitlines(keepends=True) if not _redone(line, epochs_done)
+            )
+            if kept_events != data:
+                self._write_atomically(events, kept_events)
 
     # ---- kept batches (the what-if lab's input) ---------------------------------------------
 
@@ -338,6 +347,23 @@ class RunFiles:
             then = f"checkpoints/last.pt keeps epoch {kept - 1}; {fix}, then continue with: ppg-viz train --resume {self.run_dir}"
         message = f"run folder {self.run_dir}: {cause} while writing {name}; nothing is half-written, {then}"
         return RunFolderError(message.replace("\n", " "), errno_code=error.errno)
+
+
+REDONE_EVENT_KINDS = frozenset({"early_stop", "control", "checkpoint"})
+"""Events that are part of an epoch's work, written again when a resume redoes that epoch:
+its early stops, the control change applied at its start (a checkpoint before the epoch
+does not hold it) and its numbered checkpoint (``epoch`` names the epoch it saved)."""
+
+
+def _redone(line: bytes, epochs_done: int) -> bool:
+    """Whether ``line`` of events.jsonl is an event of an epoch a resume from ``epochs_done`` redoes."""
+    try:
+        event = json.loads(line)
+    except ValueError:
+        return False  # not ours to judge: kept as it is
+    if not isinstance(event, dict) or not isinstance(event.get("epoch"), int):
+        return False
+    return event.get("kind") in REDONE_EVENT_KINDS and event["epoch"] >= epochs_done
 
 
 def _torch_bytes(payload: dict[str, Any]) -> bytes:

@@ -9,6 +9,11 @@ progress.csv row is written but before its checkpoint (``rows``), halfway throug
 ``last.pt.tmp`` (``writing``), or with ``last.pt.tmp`` whole but not yet renamed over
 ``last.pt`` (``renaming``). The hooks wrap the public functions those phases run through;
 the training itself is the real one.
+
+Every run, killed or not, is steered at the start of epoch 1 as a person would from the
+control room (:data:`STEER_TARGET_KL`, a tighter early-stop target), so that the epochs the kills cut
+write events (a ``control`` event, then ``early_stop`` ones) whose repeats a resume must not
+keep. A process that resumes at epoch 1 steers again: its checkpoint is from before the change.
 """
 
 from __future__ import annotations
@@ -21,11 +26,15 @@ from typing import Any
 
 from ppg_core import run_files
 from ppg_core.config import TrainConfig
-from ppg_core.records import BaseObserver, IterationRecord
+from ppg_core.records import BaseObserver, EpochRecord, IterationRecord, RunInfo
 from ppg_core.trainer import Trainer
 from ppg_core.vector_env import VectorEnv
 
 PHASES = ("rollout", "policy", "value", "rows", "writing", "renaming")
+STEER_EPOCH = 1
+STEER_TARGET_KL = 0.002
+"""Early stops from epoch 1 or 2 on, on both test envs, none before iteration 2 of epoch 1 (the
+``policy`` kill's moment); the default 0.015 stops none of these tiny runs' epochs."""
 
 
 def tiny_config(env: str, epochs: int) -> TrainConfig:
@@ -45,6 +54,22 @@ class KillAtIteration(BaseObserver):
     def on_iteration(self, record: IterationRecord) -> None:
         if record.epoch == self.epoch and record.iteration == 2:
             die()
+
+
+class SteerAtEpoch(BaseObserver):
+    """Queues :data:`STEER_TARGET_KL` for epoch :data:`STEER_EPOCH`, whether the process gets there by
+    training epoch 0 or by resuming at it."""
+
+    def __init__(self, trainer: Trainer) -> None:
+        self.trainer = trainer
+
+    def on_run_start(self, info: RunInfo) -> None:
+        if info.start_epoch == STEER_EPOCH:
+            self.trainer.control.update(target_kl=STEER_TARGET_KL)
+
+    def on_epoch(self, record: EpochRecord) -> None:
+        if record.epoch == STEER_EPOCH - 1:
+            self.trainer.control.update(target_kl=STEER_TARGET_KL)
 
 
 def arm(trainer: Trainer, phase: str, epoch: int) -> None:
@@ -111,6 +136,7 @@ def main() -> None:
     parser.add_argument("--kill", help="PHASE@EPOCH, PHASE one of " + ", ".join(PHASES))
     arguments = parser.parse_args()
     trainer = Trainer(tiny_config(arguments.env, arguments.epochs), run_dir=arguments.run_dir, resume=arguments.resume)
+    trainer.observers.append(SteerAtEpoch(trainer))
     if arguments.kill:
         phase, epoch = arguments.kill.split("@")
         arm(trainer, phase, int(epoch))

@@ -265,7 +265,8 @@ def test_resume_drops_a_partial_last_row(disk: Path) -> None:
     assert len(assert_whole_rows(disk / "run" / "progress.csv", PROGRESS_COLUMNS)) == 3
     assert len(assert_whole_rows(disk / "run" / "timing.csv", TIMING_COLUMNS)) == 3
     lines = (disk / "run" / "events.jsonl").read_text().splitlines()
-    assert [json.loads(line)["message"] for line in lines] == ["epoch 0", "epoch 1", "epoch 2"]
+    # Epoch 2's control event goes with its row: last.pt, from before epoch 2, does not hold that change.
+    assert [json.loads(line)["message"] for line in lines] == ["epoch 0", "epoch 1"]
 
 
 # ---- a real tiny training ----------------------------------------------------------------------

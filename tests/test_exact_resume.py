@@ -5,10 +5,12 @@ of an epoch in turn (tests/kill_points.py: the roll-out, the policy iterations, 
 fit, between its progress.csv row and its checkpoint, halfway through writing the
 checkpoint, before its rename) and once from outside at a moment of the OS's choosing,
 resuming after each kill, and once with one of its env worker processes killed (the run
-stops, naming it, and resumes); the resumed run's progress.csv must be byte-identical and its
-final weights and optimizer states bit-identical. With the envs restarted on resume (as
-ppg-viz did before the checkpoint held them), the roll-outs after the first kill differ and
-this fails.
+stops, naming it, and resumes); the resumed run's progress.csv must be byte-identical, its
+events.jsonl the same events (less those only a resumed run has), and its final weights and
+optimizer states bit-identical. With the envs restarted on resume (as ppg-viz did before the
+checkpoint held them), the roll-outs after the first kill differ and this fails; with
+events.jsonl kept whole on resume (as before), the events of every epoch a kill cut are
+there twice.
 """
 
 from __future__ import annotations
@@ -75,6 +77,17 @@ def resumes(run_dir: Path) -> int:
     return sum(1 for line in path.read_text().splitlines() if json.loads(line)["kind"] == "resume")
 
 
+RESUME_ONLY = ("resume", "resume_inexact", "env_worker_died")
+"""Event kinds only a killed and resumed run has: each resume says where it resumed (and an
+inexact one says why), and the env worker killed from outside is a fault the uninterrupted
+run never had. Every other event is the uninterrupted run's, field for field: an event holds
+no wall-clock time (update, epoch, iteration, kind, message), so none is left out for that."""
+
+
+def comparable_events(run_dir: Path) -> list[dict[str, object]]:
+    return [event for event in events_of(run_dir) if event["kind"] not in RESUME_ONLY]
+
+
 def final_state(run_dir: Path) -> dict[str, object]:
     state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
     return {key: state[key] for key in ("policy", "value", "policy_optimizer", "value_optimizer", "env_steps")}
@@ -118,6 +131,9 @@ def test_a_run_killed_in_every_phase_and_resumed_is_the_uninterrupted_run(env: s
     assert "resume_inexact" not in kinds
     assert resumes(cut) == len(kills) + 2  # after each kill, the two from outside included
     assert (cut / "progress.csv").read_bytes() == (whole / "progress.csv").read_bytes()
+    events = comparable_events(whole)
+    assert {"control", "early_stop"} <= {event["kind"] for event in events}, "the kills cut epochs with events"
+    assert comparable_events(cut) == events
     assert_same(final_state(cut), final_state(whole), "last.pt")
 
 

@@ -44,7 +44,7 @@ from app.serving import (
 )
 from ppg_core.config import ConfigError, TrainConfig
 from ppg_core.envs import EnvError, check_env_id
-from ppg_core.run_files import RunFiles, default_run_dir
+from ppg_core.run_files import RunFiles, RunFolderError, default_run_dir
 
 if TYPE_CHECKING:
     from app.rerun.viewer import RerunWebViewer
@@ -206,6 +206,12 @@ class TrainCommand:
             trainer = Trainer(
                 config, run_dir=run_dir, observers=observers, control=control, resume=config.resume is not None
             )
+        except RunFolderError as error:
+            # A folder that cannot be written is the disk's fault, not bad input: the same exit
+            # code as when it fails mid-run (a RunFolderError is a ConfigError, so caught first).
+            stop_all(servers, EXIT_OK)
+            print(f"ppg-viz: {error}", file=sys.stderr)
+            return EXIT_RUN_FOLDER
         except ConfigError as error:
             stop_all(servers, EXIT_OK)
             fail(str(error))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import errno
 import io
 import json
@@ -341,3 +342,27 @@ def test_ppg_viz_train_on_a_folder_made_immutable_mid_run_says_one_line(disk: Pa
     resumed = ppg_viz("train", *flags, "--epochs", "8", "--resume", str(run_dir))
     assert resumed.returncode == 0, resumed.stderr
     assert len(assert_whole_rows(run_dir / "progress.csv", PROGRESS_COLUMNS)) == 9
+
+
+def test_ppg_viz_train_on_a_folder_it_cannot_write_at_start_up_exits_4(disk: Path) -> None:
+    """A folder that cannot be written when the run starts (new or resumed) is the disk's fault,
+    said in one line with exit code 4 as mid-run; not bad input (2), which it was."""
+    flags = ["--no-viewer", "--no-control-room", "--no-open"]
+    resumable = disk / "resumable"
+    Trainer(dataclasses.replace(config(), epochs=1), run_dir=resumable).run()
+    remount(disk, "ro")
+    try:
+        new = ppg_viz("train", "--env", ENV, "--epochs", "1", *flags, "--out", str(disk / "new"))
+        resumed = ppg_viz("train", "--resume", str(resumable), *flags)
+    finally:
+        remount(disk, "rw")
+    for result, fragments in [
+        (new, ("read-only file system while writing the folder itself", "no checkpoint yet")),
+        (resumed, ("read-only file system while writing config.json", "checkpoints/last.pt keeps epoch 0")),
+    ]:
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 4 and len(lines) == 1, result.stderr
+        assert lines[0].startswith("ppg-viz: run folder ") and "Traceback" not in result.stderr
+        for fragment in fragments:
+            assert fragment in lines[0], lines[0]
+    assert not (disk / "new").exists()

@@ -226,11 +226,8 @@ class TrainCommand:
             with interruptible():
                 result = trainer.run()
         except KeyboardInterrupt:
-            print(
-                f"\ninterrupted: checkpoints/last.pt keeps epoch {trainer.epoch - 1}; "
-                f"continue with: ppg-viz train --resume {run_dir}",
-                file=sys.stderr,
-            )
+            resume = f"; continue with: ppg-viz train --resume {run_dir}" if trainer.epoch else ""
+            print(f"\ninterrupted: {trainer.kept()}{resume}", file=sys.stderr)
             stop_all(servers, EXIT_INTERRUPTED)
             return EXIT_INTERRUPTED
         keep_serving = self.serve.serve_secs is not None or sys.stdin.isatty()
@@ -247,8 +244,10 @@ class TrainCommand:
             print(f"ppg-viz: {result.reason}", file=sys.stderr)
             return EXIT_RUN_FOLDER
         if result.status == "non_finite":
+            last = f"the last good checkpoint is {run_dir}/checkpoints/last.pt"
+            kept = last if result.epochs_done else trainer.kept()  # before epoch 0 ended there is none
             fail(
-                f"stopped at epoch {result.epochs_done}: {result.reason}; the last good checkpoint is {run_dir}/checkpoints/last.pt "
+                f"stopped at epoch {result.epochs_done}: {result.reason}; {kept} "
                 "(lower --pi-lr or check the env's observations and rewards)"
             )
         print(

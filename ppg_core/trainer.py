@@ -199,10 +199,10 @@ class Trainer:
         except NonFiniteError as error:
             status, reason = "non_finite", str(error)
             with contextlib.suppress(RunFolderError):  # the reason is said either way
-                self._event("nan_guard", f"{error}; stopped, checkpoints/last.pt keeps epoch {self.epoch - 1}")
+                self._event("nan_guard", f"{error}; stopped, {self.kept()}")
         except EnvWorkerDied as error:
             # The run cannot go on without its envs; the epoch in flight is lost, the checkpoint is not.
-            status, reason = "env_worker_died", f"{error}; stopped, {self._kept()}"
+            status, reason = "env_worker_died", f"{error}; stopped, {self.kept()}"
             with contextlib.suppress(RunFolderError):
                 self._event("env_worker_died", reason)
         except RunFolderError as error:
@@ -263,10 +263,14 @@ class Trainer:
         )
         return envs, tracker
 
-    def _kept(self) -> str:
-        """What the run folder keeps for ``--resume``, said in words."""
+    def kept(self) -> str:
+        """What the run folder keeps for ``--resume``, said in words (for a stop's message).
+
+        Before the first epoch ended there is no checkpoint, so naming a kept epoch
+        (``epoch -1``) would be false, and ``--resume`` would refuse the folder.
+        """
         if self.epoch == 0:
-            return "before its first epoch ended (nothing to resume: start it again)"
+            return "no epoch finished, nothing kept (nothing to resume: start it again with a new --out)"
         return f"checkpoints/last.pt keeps epoch {self.epoch - 1}"
 
     def _apply_control(self) -> None:

@@ -118,6 +118,33 @@ def test_sigkill_then_resume_loses_at_most_the_epoch_in_flight(tmp_path: Path) -
     assert '"kind": "resume"' in (out / "events.jsonl").read_text()
 
 
+def test_a_run_interrupted_in_its_first_epoch_names_no_kept_epoch(tmp_path: Path) -> None:
+    """Ctrl-C (here SIGTERM, its twin) before epoch 0 ended: nothing is kept, and the line says so
+    instead of "keeps epoch -1", with no --resume to offer (it would refuse the folder)."""
+    stdout = tmp_path / "stdout.txt"
+    flags = [*ENV, "--steps-per-epoch", "200000", "--num-envs", "2", "--epochs", "1", "--no-viewer", "--no-robot"]
+    with stdout.open("w") as output:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "train", *flags, "--out", str(tmp_path / "run"),
+             *port_flags("--control-port")],
+            stdout=output, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while "training ppg on" not in stdout.read_text():  # the run has started its first epoch
+            assert process.poll() is None and time.monotonic() < deadline, process.communicate()[1]
+            time.sleep(0.05)
+        os.kill(process.pid, signal.SIGTERM)
+        _, stderr = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    assert process.returncode == 130, stderr
+    assert stderr.strip().splitlines() == [
+        "interrupted: no epoch finished, nothing kept (nothing to resume: start it again with a new --out)"
+    ], stderr
+
+
 def test_same_seed_same_num_envs_gives_identical_progress(tmp_path: Path) -> None:
     # Two worker processes answer in any order; the file must not depend on it. Exact on any CPU:
     # both runs are on this machine, and the same seed makes the same operations in the same order.

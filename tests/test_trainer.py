@@ -133,7 +133,19 @@ def test_non_finite_observation_stops_cleanly_and_keeps_the_last_checkpoint(tmp_
     state = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)
     assert state["epochs_done"] == 1
     assert [event.kind for event in recorder.events][-1] == "nan_guard"
+    assert "checkpoints/last.pt keeps epoch 0" in recorder.events[-1].message
     assert recorder.ended == 1
+
+
+def test_a_stop_in_the_first_epoch_names_no_kept_epoch(tmp_path: Path, recorder) -> None:
+    """Before epoch 0 ends nothing is kept: no message says "keeps epoch -1" (it did)."""
+    # 200 steps per env: the env breaks at step 151 of epoch 0.
+    config = small(env="TestBrokenObservation-v0", epochs=3, steps_per_epoch=400, num_envs=2)
+    result = Trainer(config, run_dir=tmp_path / "run", observers=[recorder]).run()
+    assert result.status == "non_finite" and result.epochs_done == 0
+    guard = recorder.events[-1]
+    assert guard.kind == "nan_guard" and "no epoch finished, nothing kept" in guard.message, guard.message
+    assert "epoch -1" not in guard.message
 
 
 def test_infinite_reward_is_caught_before_it_reaches_the_policy(tmp_path: Path, recorder) -> None:
@@ -178,4 +190,5 @@ def test_an_env_worker_that_fails_to_start_stops_the_run_with_its_reason(tmp_pat
     result = Trainer(config, run_dir=tmp_path / "run", observers=[recorder]).run()
     assert result.status == "env_worker_died" and result.epochs_done == 0
     assert "env worker 0 (TestUnseeded-v0) failed" in result.reason and "nothing to resume" in result.reason
+    assert "no epoch finished, nothing kept" in result.reason and "epoch -1" not in result.reason
     assert recorder.ended == 1  # the observers are told the run ended (the live view stops its server)

@@ -5,10 +5,13 @@ Actions are passed to the envs exactly as sampled (see :mod:`ppg_core.envs`).
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import multiprocessing as mp
 import signal
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import TypeVar
@@ -224,6 +227,32 @@ def _worker(
         connection.send(("error", f"{type(error).__name__}: {error}"))
 
 
+@contextlib.contextmanager
+def _interrupts_held() -> Iterator[None]:
+    """Hold Ctrl-C and SIGTERM back until the block is done, then deliver them as they came.
+
+    Around starting a worker: an interrupt that lands inside :meth:`multiprocessing.Process.start`
+    leaves a child whose pid is lost, and whose start-up data was cut off, so it prints a
+    traceback of its own. Held, the interrupt comes once the worker is one this vector can end.
+    Python runs signal handlers in the main thread only, so elsewhere nothing is held.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = {number: signal.signal(number, lambda got, _frame: held.append(got)) for number in _INTERRUPTS}
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+        for got in held:
+            signal.raise_signal(got)  # to the handler it was meant for (KeyboardInterrupt, most often)
+
+
+_INTERRUPTS = (signal.SIGINT, signal.SIGTERM)
+
+
 class VectorEnv:
     """``E`` copies of an env, spread over ``W = min(E, workers)`` processes (or in-process for E = 1).
 
@@ -265,27 +294,51 @@ class VectorEnv:
         workers = min(workers, self.num_envs)
         context = mp.get_context("spawn")  # fork after torch and pybullet have started is unsafe
         bounds = np.linspace(0, self.num_envs, workers + 1).round().astype(int)
-        for start, stop in itertools.pairwise(bounds):
-            parent, child = context.Pipe()
-            process = context.Process(
-                target=_worker,
-                args=(
-                    child,
-                    env_id,
-                    max_episode_steps,
-                    seeds[start:stop],
-                    None if replays is None else replays[start:stop],
-                ),
-                daemon=True,
-            )
-            process.start()
-            child.close()
-            self._connections.append(parent)
-            self._processes.append(process)
-            self._slices.append(slice(int(start), int(stop)))
-        firsts = [self._receive(connection, np.ndarray) for connection in self._connections]
+        try:
+            for start, stop in itertools.pairwise(bounds):
+                parent, child = context.Pipe()
+                process = context.Process(
+                    target=_worker,
+                    args=(
+                        child,
+                        env_id,
+                        max_episode_steps,
+                        seeds[start:stop],
+                        None if replays is None else replays[start:stop],
+                    ),
+                    daemon=True,
+                )
+                self._connections.append(parent)
+                with _interrupts_held():  # an interrupt comes once the worker is in the lists
+                    try:
+                        process.start()
+                    finally:
+                        child.close()
+                    self._processes.append(process)
+                    self._slices.append(slice(int(start), int(stop)))
+            firsts = [self._receive(connection, np.ndarray) for connection in self._connections]
+        except BaseException:
+            # No caller gets a vector to close, and a process that outlives this one (a reused
+            # Ray worker trains run after run) would keep the workers already started.
+            self._end_workers()
+            raise
         self.first_observations = np.concatenate(firsts)
         self._check_restored(replays)
+
+    def _end_workers(self) -> None:
+        """Terminate and join every worker started so far, and close their pipes."""
+        for process in self._processes:
+            if process.is_alive():
+                process.terminate()
+        for process in self._processes:
+            process.join(timeout=5)
+            if process.is_alive():  # SIGTERM ignored or stuck in native code
+                process.kill()
+                process.join(timeout=5)
+        for connection in self._connections:
+            connection.close()
+        self._connections.clear()
+        self._processes.clear()
 
     def _check_restored(self, replays: list[EnvReplay] | None) -> None:
         if replays is not None:

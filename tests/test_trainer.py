@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import multiprocessing
+import os
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,6 +21,7 @@ from ppg_core.config import TrainConfig
 from ppg_core.objectives import PointClass, classify_points
 from ppg_core.records import QueuedObserver
 from ppg_core.trainer import Trainer
+from ppg_core.vector_env import EnvWorkerDied, VectorEnv
 
 from .conftest import Recorder
 
@@ -192,3 +198,49 @@ def test_an_env_worker_that_fails_to_start_stops_the_run_with_its_reason(tmp_pat
     assert "env worker 0 (TestUnseeded-v0) failed" in result.reason and "nothing to resume" in result.reason
     assert "no epoch finished, nothing kept" in result.reason and "epoch -1" not in result.reason
     assert recorder.ended == 1  # the observers are told the run ended (the live view stops its server)
+
+
+def test_an_env_worker_that_fails_to_start_leaves_no_worker_behind() -> None:
+    """Worker 1's env raises while it starts (gymnasium refuses a negative seed) after worker 0
+    is up: worker 0 is ended too, not left to a process that goes on (a reused Ray worker)."""
+    before = {process.pid for process in multiprocessing.active_children()}
+    with pytest.raises(EnvWorkerDied, match=r"env worker 1 \(Pendulum-v1\) failed: .*Seed must be greater or equal"):
+        VectorEnv("Pendulum-v1", 200, [1, 2, -1, 3], workers=2)
+    left = [process for process in multiprocessing.active_children() if process.pid not in before]
+    assert not left, f"env workers left running: {left}"
+
+
+def child_processes() -> set[int]:
+    """This process's children now (Linux: /proc/<pid>/task/*/children), multiprocessing's
+    resource tracker left out (it stays for the whole session once a process was spawned)."""
+    found = set()
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            with contextlib.suppress(OSError):
+                if b"resource_tracker" not in Path(f"/proc/{child}/cmdline").read_bytes():
+                    found.add(int(child))
+    return found
+
+
+def test_ctrl_c_while_a_worker_is_being_spawned_ends_every_worker(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C that lands inside Process.start (here: right after worker 1's child is spawned)
+    is held until the worker is one the vector can end; it was raised inside, losing the child."""
+    from multiprocessing import popen_spawn_posix
+
+    launch, launched = popen_spawn_posix.Popen._launch, []
+
+    def launch_then_interrupt(self: Any, process: Any) -> None:
+        launch(self, process)
+        launched.append(self.pid)
+        if len(launched) == 2:
+            signal.raise_signal(signal.SIGINT)
+
+    monkeypatch.setattr(popen_spawn_posix.Popen, "_launch", launch_then_interrupt)
+    before = child_processes()
+    with pytest.raises(KeyboardInterrupt):
+        VectorEnv("Pendulum-v1", 200, [1, 2, 3, 4], workers=2)
+    assert len(launched) == 2
+    deadline = time.monotonic() + 10
+    while (left := child_processes() - before) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not left, f"worker processes left (not ended, or not reaped): {sorted(left)}"

@@ -12,11 +12,13 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, get_args
+from typing import Annotated, Any, get_args
+
+from typing_extensions import Doc
 
 from ppg_core.algorithms import ALGORITHMS, AlgorithmName, algorithm
 from ppg_core.networks import Activation, PolicySpec
-from ppg_core.settings import ConfigError, KeepSchedule, Settings
+from ppg_core.settings import SETTING_RANGES, ConfigError, KeepSchedule, Settings, setting_default, setting_help
 
 __all__ = ["ConfigError", "TrainConfig", "usable_cores"]
 
@@ -58,29 +60,24 @@ class TrainConfig:
     gae_lambda: float = 0.97
     """GAE lambda, in [0, 1]."""
 
-    max_iterations: int | None = None
-    """Policy iterations (gradient steps) per epoch, n in Algorithm 1. Default: 80 for ppo/ppg/ppg-nclip/ppo-nclip, 1 for vpg."""
+    # The steerable settings: type, default and help from their one declaration (ppg_core.settings).
+    max_iterations: Annotated[int | None, Doc(setting_help("max_iterations"))] = None
 
     value_iterations: int = 80
     """Full-batch value-function steps per epoch; always all of them, also after an early stop."""
 
-    pi_lr: float = 3e-4
-    """Adam learning rate of the policy (full batch)."""
+    pi_lr: Annotated[float, Doc(setting_help("pi_lr"))] = setting_default("pi_lr")
 
     vf_lr: float = 1e-3
     """Adam learning rate of the value function (full batch)."""
 
-    upper: float = 0.2
-    """PPG's upper clip bound u_b > 0: samples with A >= 0 and d > u_b get zero gradient."""
+    upper: Annotated[float, Doc(setting_help("upper"))] = setting_default("upper")
 
-    lower: float = -0.2
-    """PPG's lower clip bound l_b < 0: samples with A < 0 and d < l_b get zero gradient."""
+    lower: Annotated[float, Doc(setting_help("lower"))] = setting_default("lower")
 
-    clip_ratio: float = 0.2
-    """PPO's epsilon in (0, 1): the ratio is clipped to [1 - eps, 1 + eps]."""
+    clip_ratio: Annotated[float, Doc(setting_help("clip_ratio"))] = setting_default("clip_ratio")
 
-    target_kl: float | None = 0.015
-    """Early stop: before each policy step, stop if mean(-d) (k1, Spinning Up's approx_kl) exceeds this (ppo, ppg, ppg-nclip, ppo-nclip; never vpg). The paper's D_MC^Target; no factor on top. None: never stop early."""
+    target_kl: Annotated[float | None, Doc(setting_help("target_kl"))] = setting_default("target_kl")
 
     hidden_sizes: tuple[int, ...] = (64, 64)
     """Hidden layer widths of both the policy-mean and the value MLPs."""
@@ -133,14 +130,8 @@ class TrainConfig:
     @property
     def settings(self) -> Settings:
         """The steerable settings this configuration starts the run with."""
-        return Settings(
-            upper=self.upper,
-            lower=self.lower,
-            clip_ratio=self.clip_ratio,
-            target_kl=self.target_kl,
-            max_iterations=self.policy_iterations,
-            pi_lr=self.pi_lr,
-        )
+        steered = {name: getattr(self, name) for name in SETTING_RANGES}
+        return Settings(**{**steered, "max_iterations": self.policy_iterations})
 
     @property
     def policy_spec(self) -> PolicySpec:

@@ -10,22 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-from typing import Literal, TypedDict
+from typing import Literal
 
-from ppg_core.settings import Settings, SettingsError
+from ppg_core.settings import SETTING_RANGES, Settings, SettingsError
 
 Boundary = Literal["iteration", "epoch"]
-
-
-class SettingsChanges(TypedDict, total=False):
-    """The :class:`Settings` fields a queued update changes (the others stay as they are)."""
-
-    upper: float
-    lower: float
-    clip_ratio: float
-    target_kl: float | None
-    max_iterations: int
-    pi_lr: float
 
 
 class Control:
@@ -48,7 +37,8 @@ class Control:
         self._grant: Boundary | None = None
         self._epoch_passes = 0
         self._waiting_at: Boundary | None = None
-        self._pending: SettingsChanges = {}
+        self._pending: dict[str, float | int | None] = {}
+        """The :class:`Settings` fields a queued update changes (the others stay as they are)."""
         self._current: Settings | None = None
 
     # ---- the app's side ------------------------------------------------------------------
@@ -85,40 +75,24 @@ class Control:
             self._stop = True
             self._condition.notify_all()
 
-    def update(
-        self,
-        *,
-        upper: float | None = None,
-        lower: float | None = None,
-        clip_ratio: float | None = None,
-        target_kl: float | Literal["keep"] | None = "keep",
-        max_iterations: int | None = None,
-        pi_lr: float | None = None,
-    ) -> Settings:
-        """Queue new settings for the next epoch; returns what will apply.
+    def update(self, **changes: float | int | None) -> Settings:
+        """Queue new settings for the next epoch, by :class:`Settings` field name; returns what will apply.
+
+        A setting not named keeps its value; ``target_kl=None`` means never stop early.
 
         Raises:
-            SettingsError: a value out of range (:meth:`Settings.validate`), or the run has not
-                started; nothing is queued then.
+            SettingsError: a name that is no steerable setting, a value out of range
+                (:meth:`Settings.validate`), or the run has not started; nothing is queued then.
         """
+        unknown = sorted(set(changes) - set(SETTING_RANGES))
+        if unknown:
+            raise SettingsError(f"{', '.join(unknown)}: not a steerable setting; one of {', '.join(SETTING_RANGES)}")
         with self._condition:
-            changes = SettingsChanges(**self._pending)
-            if upper is not None:
-                changes["upper"] = upper
-            if lower is not None:
-                changes["lower"] = lower
-            if clip_ratio is not None:
-                changes["clip_ratio"] = clip_ratio
-            if max_iterations is not None:
-                changes["max_iterations"] = max_iterations
-            if pi_lr is not None:
-                changes["pi_lr"] = pi_lr
-            if target_kl != "keep":
-                changes["target_kl"] = target_kl
             if self._current is None:
                 raise SettingsError("the run has not started yet: try again once it has")
-            candidate = dataclasses.replace(self._current, **changes).validate()
-            self._pending = changes
+            merged = {**self._pending, **changes}
+            candidate = dataclasses.replace(self._current, **merged).validate()  # type: ignore[arg-type]
+            self._pending = merged
             return candidate
 
     @property
@@ -148,7 +122,8 @@ class Control:
         with self._condition:
             if not self._pending:
                 return None
-            candidate = dataclasses.replace(current, **self._pending)
+            # The names and values were checked by update(), field by field.
+            candidate = dataclasses.replace(current, **self._pending)  # type: ignore[arg-type]
             self._pending = {}
             if candidate == current:
                 return None

@@ -1,9 +1,14 @@
-"""The settings a person may steer between epochs, their valid ranges, and their one validator.
+"""The settings a person may steer between epochs: each declared once, with its range, flag, symbol and meaning.
 
-The CLI's :class:`ppg_core.config.TrainConfig`, :meth:`ppg_core.control.Control.update` and
-the app's forms all check these values with :meth:`Settings.validate`, so a bad value gets
-the same message wherever it was typed. :data:`SETTING_RANGES` is the table the forms build
-their numeric inputs from. What u_b, l_b and eps bound: docs/algorithms.md, "The objectives".
+A steerable setting is one field of :class:`Settings`, declared with :func:`steerable`: its
+default, its valid range and its words (the paper's symbol, what it is, why a value is
+refused, its ``--help`` text). Everything else derives from that declaration: the
+command-line flag and its help (:class:`ppg_core.config.TrainConfig`, via
+:func:`setting_help` and :func:`setting_default`), the one validator
+(:meth:`Settings.validate`, used by the CLI, :meth:`ppg_core.control.Control.update` and the
+app's forms, so a bad value gets the same message wherever it was typed), the control
+messages, and the forms' inputs (:data:`SETTING_RANGES`). What u_b, l_b and eps bound:
+docs/algorithms.md, "The objectives".
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any, Final
 
 
 class ConfigError(ValueError):
@@ -23,12 +29,11 @@ class SettingsError(ConfigError):
 
 @dataclass(frozen=True)
 class SettingRange:
-    """The valid values of one setting: ``minimum`` to ``maximum`` (None: unbounded on that side)."""
+    """One steerable setting's declaration: its valid values ``minimum`` to ``maximum`` (None:
+    unbounded on that side) and the words every place that shows or refuses it uses."""
 
     symbol: str
     """The paper's symbol, as the plane and the forms label it."""
-    flag: str
-    """The command-line flag that sets it."""
     minimum: float | None
     maximum: float | None
     minimum_open: bool
@@ -39,10 +44,21 @@ class SettingRange:
     integer: bool = False
     none_allowed: bool = False
     """None is a valid value (``target_kl``: never stop early)."""
+    none_means: str = ""
+    """What None means, for a form's checkbox."""
     why: str = ""
     """Said after the range when a value is refused."""
     meaning: str = ""
     """What the setting is, in a few words, for a form's label."""
+    help: str = ""
+    """The command line's ``--help`` text for the flag."""
+    name: str = ""
+    """The :class:`Settings` field (and so the config field); filled in from the declaration."""
+
+    @property
+    def flag(self) -> str:
+        """The command-line flag that sets it: ``--`` and the field's name in kebab case."""
+        return "--" + self.name.replace("_", "-")
 
     @property
     def label(self) -> str:
@@ -80,69 +96,78 @@ class SettingRange:
         return f"{self.symbol} ({self.flag}) must be {self.describe()}, got {value}{reason}"
 
 
-SETTING_RANGES: dict[str, SettingRange] = {
-    "upper": SettingRange(
-        "u_b", "--upper", 0.0, None, True, True, 0.01, why="PPG clips A >= 0 samples above a positive bound",
-        meaning="PPG's upper bound",
-    ),
-    "lower": SettingRange(
-        "l_b", "--lower", None, 0.0, True, True, 0.01, why="PPG clips A < 0 samples below a negative bound",
-        meaning="PPG's lower bound",
-    ),
-    "clip_ratio": SettingRange(
-        "eps", "--clip-ratio", 0.0, 1.0, True, True, 0.01, why="PPO clips the ratio r to [1 - eps, 1 + eps]",
-        meaning="PPO's clip ratio",
-    ),
-    "target_kl": SettingRange(
-        "target KL D_MC^Target",
-        "--target-kl",
-        0.0,
-        None,
-        True,
-        True,
-        0.001,
-        none_allowed=True,
-        why="the early stop's threshold on k1 = mean(-d); None never stops early",
-        meaning="the early stop's KL threshold",
-    ),
-    "max_iterations": SettingRange(
-        "n", "--max-iterations", 1, None, False, True, 1, integer=True, meaning="policy iterations per epoch"
-    ),
-    "pi_lr": SettingRange(
-        "pi_lr", "--pi-lr", 0.0, 1.0, True, False, 1e-5, meaning="the policy's Adam learning rate"
-    ),
-}
-"""Each steerable setting's valid range, by :class:`Settings` field name."""
+_DECLARATION = "steerable"
+"""The key of a :class:`Settings` field's metadata that holds its :class:`SettingRange`."""
+
+
+def steerable(default: float | int | None, declaration: SettingRange) -> Any:
+    """A :class:`Settings` field: its default and its declaration, in one place."""
+    return dataclasses.field(default=default, metadata={_DECLARATION: declaration})
 
 
 @dataclass(frozen=True)
 class Settings:
     """The settings a person may steer between epochs (see :class:`ppg_core.control.Control`).
 
-    Defaults are the paper's (Section "Algorithms and Settings").
+    Defaults are the paper's (Section "Algorithms and Settings"). Each field is a setting's
+    whole declaration (:func:`steerable`).
     """
 
-    upper: float = 0.2
-    """PPG's u_b."""
-    lower: float = -0.2
-    """PPG's l_b."""
-    clip_ratio: float = 0.2
-    """PPO's eps."""
-    target_kl: float | None = 0.015
-    """The early stop's D_MC^Target; None: never stop early."""
-    max_iterations: int = 80
-    """n of Algorithm 1: policy steps per epoch."""
-    pi_lr: float = 3e-4
-    """Adam's learning rate for the policy."""
+    upper: float = steerable(0.2, SettingRange(
+        "u_b", 0.0, None, True, True, 0.01, why="PPG clips A >= 0 samples above a positive bound",
+        meaning="PPG's upper bound",
+        help="PPG's upper clip bound u_b > 0: samples with A >= 0 and d > u_b get zero gradient.",
+    ))  # fmt: skip
+    lower: float = steerable(-0.2, SettingRange(
+        "l_b", None, 0.0, True, True, 0.01, why="PPG clips A < 0 samples below a negative bound",
+        meaning="PPG's lower bound",
+        help="PPG's lower clip bound l_b < 0: samples with A < 0 and d < l_b get zero gradient.",
+    ))  # fmt: skip
+    clip_ratio: float = steerable(0.2, SettingRange(
+        "eps", 0.0, 1.0, True, True, 0.01, why="PPO clips the ratio r to [1 - eps, 1 + eps]",
+        meaning="PPO's clip ratio", help="PPO's epsilon in (0, 1): the ratio is clipped to [1 - eps, 1 + eps].",
+    ))  # fmt: skip
+    target_kl: float | None = steerable(0.015, SettingRange(
+        "target KL D_MC^Target", 0.0, None, True, True, 0.001, none_allowed=True, none_means="never stop early",
+        why="the early stop's threshold on k1 = mean(-d); None never stops early",
+        meaning="the early stop's KL threshold",
+        help="Early stop: before each policy step, stop if mean(-d) (k1, Spinning Up's approx_kl) exceeds this "
+        "(ppo, ppg, ppg-nclip, ppo-nclip; never vpg). The paper's D_MC^Target; no factor on top. None: never stop early.",
+    ))  # fmt: skip
+    max_iterations: int = steerable(80, SettingRange(
+        "n", 1, None, False, True, 1, integer=True, meaning="policy iterations per epoch",
+        help="Policy iterations (gradient steps) per epoch, n in Algorithm 1. "
+        "Default: 80 for ppo/ppg/ppg-nclip/ppo-nclip, 1 for vpg.",
+    ))  # fmt: skip
+    pi_lr: float = steerable(3e-4, SettingRange(
+        "pi_lr", 0.0, 1.0, True, False, 1e-5, meaning="the policy's Adam learning rate",
+        help="Adam learning rate of the policy (full batch).",
+    ))  # fmt: skip
 
     def validate(self) -> Settings:
         """Return ``self``, or raise :class:`SettingsError` naming the first value out of range."""
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            setting_range = SETTING_RANGES[field.name]
+        for name, setting_range in SETTING_RANGES.items():
+            value = getattr(self, name)
             if not setting_range.contains(value):
                 raise SettingsError(setting_range.message(value))
         return self
+
+
+SETTING_RANGES: Final[dict[str, SettingRange]] = {
+    field.name: dataclasses.replace(field.metadata[_DECLARATION], name=field.name)
+    for field in dataclasses.fields(Settings)
+}
+"""Each steerable setting's declaration, by :class:`Settings` field name, in the fields' order."""
+
+
+def setting_help(name: str) -> str:
+    """The ``--help`` text of a steerable setting's flag, from its declaration."""
+    return SETTING_RANGES[name].help
+
+
+def setting_default(name: str) -> Any:
+    """A steerable setting's default, from its declaration."""
+    return next(field.default for field in dataclasses.fields(Settings) if field.name == name)
 
 
 @dataclass(frozen=True)

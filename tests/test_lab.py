@@ -66,14 +66,14 @@ def test_a_what_if_runs_under_the_form_and_a_bad_value_is_refused(lab_run) -> No
     _, _, lab = lab_run
     assert lab.load(0)
     lab.algo_input.value = "ppg-nclip"
-    lab.form.no_target_kl_input.value = True
-    lab.form.iterations_input.value = 20
+    lab.form.none_inputs["target_kl"].value = True
+    lab.form.inputs["max_iterations"].value = 20
     assert lab.run_whatif()
     assert lab.whatif is not None and len(lab.whatif.snapshots) == 21
     assert not any(snapshot.early_stop for snapshot in lab.whatif.snapshots)
     assert "ppg-nclip: all 20 steps" in lab.summary.content
     before = lab.whatif
-    lab.form.lower_input.value = 0.1
+    lab.form.inputs["lower"].value = 0.1
     assert not lab.run_whatif()
     assert "refused, nothing re-run" in lab.message.content and "l_b (--lower) must be < 0" in lab.message.content
     assert lab.whatif is before, "a refused value changes nothing"

@@ -37,17 +37,17 @@ def test_bad_values_are_refused_with_a_message_and_never_queued() -> None:
     room = ControlRoom(control, port=free_port())
     try:
         # Numeric inputs: what a browser sends is a number, NaN included; the validator words each refusal.
-        cases = [("upper_input", -0.1, "u_b (--upper) must be > 0"), ("lower_input", 0.3, "l_b (--lower) must be < 0"),
-                 ("target_kl_input", 0.0, "target KL"), ("upper_input", math.nan, "got nan"),
-                 ("pi_lr_input", 5.0, "pi_lr (--pi-lr) must be in (0, 1]"), ("iterations_input", 2.5, "must be an integer >= 1")]  # fmt: skip
-        for field, value, fragment in cases:
-            good = getattr(room.form, field).value
-            getattr(room.form, field).value = value
+        cases = [("upper", -0.1, "u_b (--upper) must be > 0"), ("lower", 0.3, "l_b (--lower) must be < 0"),
+                 ("target_kl", 0.0, "target KL"), ("upper", math.nan, "got nan"),
+                 ("pi_lr", 5.0, "pi_lr (--pi-lr) must be in (0, 1]"), ("max_iterations", 2.5, "must be an integer >= 1")]  # fmt: skip
+        for name, value, fragment in cases:
+            good = room.form.inputs[name].value
+            room.form.inputs[name].value = value
             assert room.apply_settings() is False
             assert "refused, nothing changed" in room.message.content and fragment in room.message.content
-            getattr(room.form, field).value = good
+            room.form.inputs[name].value = good
         assert control.take_settings(TrainConfig().settings) is None, "nothing was queued"
-        room.form.upper_input.value = 0.3
+        room.form.inputs["upper"].value = 0.3
         assert room.apply_settings() is True
         applied = control.take_settings(TrainConfig().settings)
         assert applied is not None and applied.upper == 0.3
@@ -74,3 +74,38 @@ def test_plane_series_match_the_classes_of_the_recording(tmp_path) -> None:
     assert by_class[PointClass.Q1_CLIPPED] == counts.ppg_clip_upper
     assert by_class[PointClass.Q3_CLIPPED] == counts.ppg_clip_lower
     assert sum(by_class.values()) == 400
+
+
+def test_epoch_updates_run_on_the_page_thread_not_the_trainers(tmp_path) -> None:
+    """The Observer contract: the trainer hands an epoch over and goes on; the folder listing
+    (the lab's refresh) and the page's markdown happen on the control room's own thread."""
+    import dataclasses
+    import threading
+    import time
+
+    from ppg_core.trainer import Trainer
+
+    recorder = Recorder()
+    room = ControlRoom(Control(), port=free_port())
+    try:
+        config = TrainConfig(env="InvertedPendulumBulletEnv-v0", epochs=1, steps_per_epoch=200, num_envs=1,
+                             max_iterations=2, value_iterations=1)  # fmt: skip
+        Trainer(config, run_dir=tmp_path / "run", observers=[recorder, room]).run()
+        assert room.lab is not None
+        ran_on: list[str] = []
+
+        def slow_refresh() -> None:
+            ran_on.append(threading.current_thread().name)
+            time.sleep(1.0)  # a slow disk
+
+        room.lab.refresh = slow_refresh  # type: ignore[method-assign]
+        started = time.perf_counter()
+        room.on_epoch(dataclasses.replace(recorder.epochs[0], epoch=41))  # a line the run did not show
+        assert time.perf_counter() - started < 0.2, "on_epoch waited for the page"
+        deadline = time.monotonic() + 10
+        while "epoch 41: return" not in room.events.content:
+            assert time.monotonic() < deadline, "the epoch never reached the page"
+            time.sleep(0.05)
+        assert ran_on and set(ran_on) == {"control-room"}, ran_on
+    finally:
+        room.stop()

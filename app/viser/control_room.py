@@ -1,7 +1,8 @@
 """The viser control room: the live plane as a 2D scatter with axes, its counts, and the controls.
 
 rerun is the log and the time machine; this page is where a person acts. It shows the
-latest snapshot (at most ``refresh_hz`` times a second, from its own thread), and writes
+latest snapshot (at most ``refresh_hz`` times a second, from its own thread: the trainer's
+thread only hands records over, and every page update and folder listing happens there), and writes
 into the run's :class:`ppg_core.control.Control`: pause, resume, step one policy iteration,
 step one epoch, and new bounds, target KL, iteration count and policy learning rate from
 the next epoch on. Every change the trainer applies becomes an event in run.rrd. A refused
@@ -10,7 +11,10 @@ value shows its reason in the page and changes nothing. All browsers share one s
 
 from __future__ import annotations
 
+import queue
+import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from app.plane_geometry import PlaneLines
@@ -22,7 +26,7 @@ from app.viser.robot_scene import RobotScene
 from ppg_core.algorithms import PPG_CLIP, algorithm
 from ppg_core.control import Control
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo
-from ppg_core.settings import Settings, SettingsError
+from ppg_core.settings import SETTING_RANGES, Settings, SettingsError
 
 DEFAULT_PORT = 8080
 
@@ -48,6 +52,8 @@ class ControlRoom(ViserPage, BaseObserver):
         self._lock = threading.Lock()
         self._algo = "ppg"
         self._stop = threading.Event()
+        self._work: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+        """Page updates handed over by the observer methods, run in order on the refresh thread."""
         self.frames_shown = 0
         self._build()
         self.robot = RobotScene(self.server)
@@ -107,16 +113,20 @@ class ControlRoom(ViserPage, BaseObserver):
         except SettingsError as error:
             self.message.content = f"**refused, nothing changed:** {error}"
             return False
-        self.message.content = (
-            f"**queued for the next epoch:** u_b {applied.upper}, l_b {applied.lower}, eps {applied.clip_ratio}, "
-            f"target KL {applied.target_kl}, iterations {applied.max_iterations}, pi lr {applied.pi_lr}"
-        )
+        values = ", ".join(f"{setting.symbol} {getattr(applied, name)}" for name, setting in SETTING_RANGES.items())
+        self.message.content = f"**queued for the next epoch:** {values}"
         return True
 
     # ---- observer --------------------------------------------------------------------------
 
+    # Each method is called on the trainer's thread and only hands its work to the refresh
+    # thread: drawing and listing the run folder never hold up training (the Observer contract).
+
     def on_run_start(self, info: RunInfo) -> None:
         self._algo = info.algo
+        self._work.put(lambda: self._show_run(info))
+
+    def _show_run(self, info: RunInfo) -> None:
         self.title.content = f"## {info.algo} on {info.env_id}\nrun folder `{info.run_dir}`"
         self.form.show(info.settings)
         if self.lab is None:
@@ -129,6 +139,9 @@ class ControlRoom(ViserPage, BaseObserver):
             self._latest = record  # only the newest matters: the page shows at most 10 a second
 
     def on_epoch(self, record: EpochRecord) -> None:
+        self._work.put(lambda: self._show_epoch(record))
+
+    def _show_epoch(self, record: EpochRecord) -> None:
         if self.lab is not None:
             self.lab.refresh()  # a kept epoch may have been written
         returns = f"{record.return_mean:.1f}" if record.episode_returns.size else "-"
@@ -136,7 +149,8 @@ class ControlRoom(ViserPage, BaseObserver):
 
     def on_event(self, record: EventRecord) -> None:
         if record.kind in ("control", "early_stop", "nan_guard", "resume", "stopped"):
-            self._add_event(f"[{record.kind}] epoch {record.epoch}: {record.message}")
+            line = f"[{record.kind}] epoch {record.epoch}: {record.message}"
+            self._work.put(lambda: self._add_event(line))
 
     def _add_event(self, line: str) -> None:
         self._event_lines = [*self._event_lines[-7:], line]
@@ -148,8 +162,23 @@ class ControlRoom(ViserPage, BaseObserver):
         where = f" at epoch {record.epoch}, iteration {record.iteration}" if record is not None else ""
         self.status.content = f"**status:** {state}{where}"
 
+    def _run_handed_over(self) -> None:
+        while True:
+            try:
+                work = self._work.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                work()
+            except Exception as error:  # a page update that fails must not end the page's refresh
+                print(f"ppg-viz: the control room could not update its page: {error!r}", file=sys.stderr, flush=True)
+
     def _refresh_loop(self) -> None:
-        while not self._stop.wait(self.refresh_secs):
+        while True:
+            stopping = self._stop.wait(self.refresh_secs)
+            self._run_handed_over()  # also on the way out: the last epoch's line is shown
+            if stopping:
+                return
             with self._lock:
                 record = self._latest
             self._show_status()
@@ -189,4 +218,4 @@ class ControlRoom(ViserPage, BaseObserver):
         stop_server(self.server)
 
     def on_run_end(self) -> None:
-        self._show_status()
+        self._work.put(self._show_status)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Final
 
-from ppg_core.objectives import PointClass
+from ppg_core.plane import PointClass
 
 Rgba = tuple[int, int, int, int]
 

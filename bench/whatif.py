@@ -22,8 +22,8 @@ import tyro
 
 from ppg_core.algorithms import algorithm
 from ppg_core.config import TrainConfig
+from ppg_core.gaussian import gaussian_log_prob
 from ppg_core.networks import PolicySpec, adam, build_policy
-from ppg_core.objectives import gaussian_log_prob
 from ppg_core.trainer import Trainer
 from ppg_core.whatif import KeptEpoch, load_kept_epoch, rerun_epoch
 

@@ -27,7 +27,7 @@ from matplotlib.axes import Axes
 from matplotlib.lines import Line2D
 
 from app.palette import CLASS_COLOURS, CLIP_LINE, CLIP_REGION, Rgba
-from ppg_core.objectives import PointClass, classify_points
+from ppg_core.plane import PointClass, classify_points
 from ppg_core.whatif import load_kept_epoch, rerun_epoch
 
 

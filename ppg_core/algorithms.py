@@ -13,14 +13,14 @@ GAE advantage. Shapes: ``logp``, ``logp_old``, ``adv`` and the returned terms ar
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Literal, TypeGuard, get_args
 
 import torch
 
-from ppg_core.objectives import PlaneCounts, ppo_clip_lines
+from ppg_core.plane import CLIP_RULES as CLIP_RULES  # the rules are the plane's; re-exported beside the algorithms
+from ppg_core.plane import NO_CLIP, PPG_CLIP, PPO_CLIP, ClipRule
 from ppg_core.settings import Settings
 
 AlgorithmName = Literal["ppg", "ppo", "vpg", "ppg-nclip", "ppo-nclip"]
@@ -71,40 +71,8 @@ def loss_ppo_nclip(logp: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor
     return torch.exp(logp - logp_old) * adv
 
 
-# --------------------------------------------------------------------------------------
-# Clip rules: where each algorithm stops pushing, drawn as two lines in the plane
-# --------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ClipRule:
-    """The lines beyond which an algorithm's samples get zero gradient, and their counts.
-
-    Points with ``A >= 0`` above the upper line and points with ``A < 0`` below the lower line
-    are clipped; Q2 and Q4 never are.
-    """
-
-    name: str
-    """For display and for recordings: ``ppg``, ``ppo`` or ``none``."""
-    thresholds: Callable[[Settings], tuple[float, float]]
-    """``settings -> (upper, lower)`` d values of the lines; ``(inf, -inf)`` for no clipping."""
-    counted: Callable[[PlaneCounts], tuple[int, int]]
-    """``counts -> (upper, lower)`` clipped counts of a snapshot."""
-
-
-PPG_CLIP = ClipRule(
-    "ppg",
-    thresholds=lambda settings: (settings.upper, settings.lower),  # d = u_b and d = l_b
-    counted=lambda counts: (counts.ppg_clip_upper, counts.ppg_clip_lower),
-)
-PPO_CLIP = ClipRule(
-    "ppo",
-    thresholds=lambda settings: ppo_clip_lines(settings.clip_ratio),  # d = log(1 + eps) and d = log(1 - eps)
-    counted=lambda counts: (counts.ppo_clip_upper, counts.ppo_clip_lower),
-)
-NO_CLIP = ClipRule("none", thresholds=lambda settings: (math.inf, -math.inf), counted=lambda counts: (0, 0))
-CLIP_RULES: Mapping[str, ClipRule] = {rule.name: rule for rule in (PPG_CLIP, PPO_CLIP, NO_CLIP)}
-"""By name, for reading a recording's rule back."""
+# Clip rules (where each algorithm stops pushing, drawn as two lines in the plane) are the
+# plane's: ppg_core.plane defines them, and they are re-exported here with the algorithms.
 
 
 # --------------------------------------------------------------------------------------

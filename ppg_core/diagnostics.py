@@ -1,7 +1,7 @@
 """The per-snapshot diagnostics of the advantage-policy plane (docs/algorithms.md, "Diagnostics of every snapshot").
 
 Computed from tensors the policy iteration already has (one forward pass serves both the
-objective and its snapshot), each statistic by its one function in :mod:`ppg_core.objectives`.
+objective and its snapshot), each statistic by its one function in :mod:`ppg_core.plane` or :mod:`ppg_core.gaussian`.
 """
 
 from __future__ import annotations
@@ -10,15 +10,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ppg_core.objectives import (
-    PlaneCounts,
-    gaussian_entropy,
-    gaussian_kl,
-    kl_k1,
-    kl_k3,
-    objective_split,
-    plane_counts,
-)
+from ppg_core.gaussian import gaussian_entropy, gaussian_kl
+from ppg_core.plane import PlaneCounts, kl_k1, kl_k3, objective_split, plane_counts
 from ppg_core.settings import Settings
 
 

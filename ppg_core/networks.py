@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ppg_core.objectives import gaussian_log_prob
+from ppg_core.gaussian import gaussian_log_prob
 
 Activation = Literal["tanh", "relu"]
 """The hidden layers' nonlinearity (the paper's: tanh)."""

@@ -18,8 +18,8 @@ import torch
 
 from ppg_core.algorithms import Algorithm
 from ppg_core.diagnostics import PlaneStatistics, PolicyAt, plane_statistics
+from ppg_core.gaussian import gaussian_log_prob
 from ppg_core.networks import GaussianPolicy
-from ppg_core.objectives import gaussian_log_prob
 from ppg_core.rollout import NonFiniteError
 from ppg_core.settings import Settings
 

@@ -72,7 +72,7 @@ def stop(process: subprocess.Popen[str]) -> None:
 def class_coloured_pixels(image: np.ndarray) -> int:
     """Pixels drawn in one of the plane's quadrant colours (within a small tolerance)."""
     from app.palette import CLASS_COLOURS
-    from ppg_core.objectives import PointClass
+    from ppg_core.plane import PointClass
 
     total = 0
     for class_id in (PointClass.Q1, PointClass.Q2, PointClass.Q3, PointClass.Q4):
@@ -146,7 +146,7 @@ def a_dot_of(image: np.ndarray, class_id: int, *, clearance: int = 5) -> tuple[i
 def select_points_and_read_the_panel(page, image: np.ndarray) -> None:
     """Click one point of two classes in the plane; each time the selection panel must show
     that point's class swatch (the colour of its class id), not the other's."""
-    from ppg_core.objectives import PointClass
+    from ppg_core.plane import PointClass
 
     panel = slice(int(0.74 * image.shape[1]), None)  # the selection panel, on the right
     # Not Q3: its blue is close to the viewer's own selection highlight.

@@ -12,7 +12,7 @@ from app.viser.control_room import ControlRoom, record_lines
 from app.viser.plane_plot import plane_columns
 from ppg_core.config import TrainConfig
 from ppg_core.control import Control
-from ppg_core.objectives import PointClass
+from ppg_core.plane import PointClass
 
 from .conftest import Recorder, free_port
 

@@ -11,7 +11,7 @@ import pytest
 from app.lessons import LESSONS, load_demo_batch
 from app.lessons.page import DemoRoom
 from app.serving import port_is_free, wait_for_port_free
-from ppg_core.objectives import plane_counts
+from ppg_core.plane import plane_counts
 
 from .conftest import free_port
 

@@ -12,7 +12,7 @@ import viser
 from app.viser.lab import NO_EPOCH, WhatIfLab, kept_epochs
 from app.viser.plane_plot import plane_columns
 from ppg_core.config import TrainConfig
-from ppg_core.objectives import PointClass
+from ppg_core.plane import PointClass
 from ppg_core.trainer import Trainer
 
 from .conftest import Recorder, free_port

@@ -28,7 +28,7 @@ from app.lessons import (
 )
 from ppg_core.algorithms import NO_CLIP, PPG_CLIP, PPO_CLIP, algorithm
 from ppg_core.config import ConfigError
-from ppg_core.objectives import PointClass, plane_counts, ppo_clip_lines
+from ppg_core.plane import PointClass, plane_counts, ppo_clip_lines
 from ppg_core.settings import Settings
 
 PAPER_BOUNDS = {"upper": 0.2, "lower": -0.2}

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from ppg_core.algorithms import ALGORITHMS, NAMES, AlgorithmName
+from ppg_core.gaussian import gaussian_log_prob
 from ppg_core.networks import GaussianPolicy, ValueFunction, adam
-from ppg_core.objectives import gaussian_log_prob
 from ppg_core.settings import Settings
 
 

@@ -12,16 +12,9 @@ from hypothesis import strategies as st
 
 from ppg_core.algorithms import ALGORITHMS, CLIP_RULES, NAMES, NO_CLIP, PPG_CLIP, PPO_CLIP, algorithm
 from ppg_core.diagnostics import PolicyAt, plane_statistics
+from ppg_core.gaussian import gaussian_entropy, gaussian_kl, gaussian_log_prob
 from ppg_core.networks import GaussianPolicy
-from ppg_core.objectives import (
-    PointClass,
-    classify_points,
-    gaussian_entropy,
-    gaussian_kl,
-    gaussian_log_prob,
-    plane_counts,
-    ppo_clip_lines,
-)
+from ppg_core.plane import PointClass, classify_points, plane_counts, ppo_clip_lines
 from ppg_core.settings import Settings
 
 

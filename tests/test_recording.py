@@ -17,7 +17,7 @@ from app.rerun.recorder import SCHEMA_VERSION, PlaneBudget, RerunRecorder
 from app.rerun.rrd import check_rrd, read_run
 from app.robot import RobotRenderer
 from ppg_core.config import TrainConfig
-from ppg_core.objectives import classify_points, ppo_clip_lines
+from ppg_core.plane import classify_points, ppo_clip_lines
 from ppg_core.records import QueuedObserver
 from ppg_core.settings import KeepSchedule
 from ppg_core.trainer import Trainer

@@ -18,7 +18,7 @@ import torch
 
 from ppg_core.algorithms import algorithm
 from ppg_core.config import TrainConfig
-from ppg_core.objectives import PointClass, classify_points
+from ppg_core.plane import PointClass, classify_points
 from ppg_core.records import QueuedObserver
 from ppg_core.trainer import Trainer
 from ppg_core.vector_env import EnvWorkerDied, VectorEnv

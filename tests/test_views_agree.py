@@ -13,7 +13,7 @@ from app.viser.control_room import ControlRoom
 from app.viser.plane_plot import css
 from ppg_core.config import TrainConfig
 from ppg_core.control import Control
-from ppg_core.objectives import PointClass
+from ppg_core.plane import PointClass
 from ppg_core.settings import KeepSchedule
 from ppg_core.trainer import Trainer
 

@@ -118,7 +118,7 @@ def summarise(episodes: list[Episode], entropy: float) -> dict[str, Any]:
 def evaluate_run(run_dir: Path, episodes: int, seed: int, record: int) -> dict[str, Any]:
     """Evaluate one run folder and write eval.csv, eval.json (and eval.rrd); returns eval.json's content."""
     from ppg_core.envs import make_env
-    from ppg_core.objectives import gaussian_entropy
+    from ppg_core.gaussian import gaussian_entropy
 
     config, policy, epochs_done = load_policy(run_dir)
     torch.set_num_threads(1)

@@ -16,7 +16,7 @@ from typing import Final
 from app.lessons.engine import DemoBatch, IterationRun
 from app.lessons.views import Lesson, PlaneView, ViewBuilder, clipped_masks, first_above, make_view, pick_iteration
 from ppg_core.algorithms import NO_CLIP, PPG_CLIP, PPO_CLIP
-from ppg_core.objectives import ppo_clip_lines
+from ppg_core.plane import ppo_clip_lines
 
 
 def _ppg_run(demo: DemoBatch, upper: float, lower: float) -> IterationRun:

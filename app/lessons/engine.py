@@ -26,7 +26,7 @@ import torch
 
 from ppg_core.algorithms import NO_CLIP, AlgorithmName, algorithm
 from ppg_core.diagnostics import PlaneStatistics
-from ppg_core.objectives import PlaneCounts, plane_counts
+from ppg_core.plane import PlaneCounts, plane_counts
 from ppg_core.records import Settings
 from ppg_core.whatif import KeptEpoch, load_kept_epoch, rerun_epoch
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from app.lessons.engine import DemoBatch
 from ppg_core.algorithms import NO_CLIP, ClipRule
-from ppg_core.objectives import PlaneCounts, classify_points
+from ppg_core.plane import PlaneCounts, classify_points
 from ppg_core.settings import Settings
 
 
@@ -36,7 +36,7 @@ class PlaneView:
     lower: float
     """PPG's l_b, the learner's."""
     clip_ratio: float
-    """PPO's eps (its lines are :func:`ppg_core.objectives.ppo_clip_lines` of it)."""
+    """PPO's eps (its lines are :func:`ppg_core.plane.ppo_clip_lines` of it)."""
     faint_rule: ClipRule | None
     """Another rule whose lines are drawn faintly (PPO's beside PPG's; PPG's beside an
     unclipped run's), or None."""

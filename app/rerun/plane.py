@@ -26,7 +26,7 @@ from app.plane_geometry import (
     x_tick_label,
     y_tick_label,
 )
-from ppg_core.objectives import PointClass
+from ppg_core.plane import PointClass
 
 TICK_HEIGHT = 0.012
 """Half-length of an A tick, in d units."""

@@ -36,7 +36,7 @@ from app.rerun.compact import CompactionError, compact_recording
 from app.rerun.live import LIVE_FLUSH_SECS, LIVE_HANG_SECS
 from app.rerun.plane import log_clip, log_plane_frame
 from ppg_core.algorithms import PPG_CLIP, ClipRule, algorithm
-from ppg_core.objectives import classify_points
+from ppg_core.plane import classify_points
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo, Settings
 from ppg_core.settings import KeepSchedule
 

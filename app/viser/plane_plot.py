@@ -16,7 +16,7 @@ import viser.uplot as uplot
 from app.palette import CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
 from app.plane_geometry import PlaneLines
 from ppg_core.algorithms import PPG_CLIP, PPO_CLIP
-from ppg_core.objectives import PointClass, classify_points
+from ppg_core.plane import PointClass, classify_points
 
 _REGION_EDGE = 1e3
 """Where the shaded clip regions end: far beyond any d, so they fill to the plot's edge."""

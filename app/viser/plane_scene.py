@@ -13,7 +13,7 @@ import numpy as np
 from app import plane_geometry as geometry
 from app.palette import AXIS_LINE, CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
 from app.plane_geometry import PlaneLines
-from ppg_core.objectives import classify_points
+from ppg_core.plane import classify_points
 
 
 def _rgb(rgba: tuple[int, int, int, int]) -> tuple[int, int, int]:

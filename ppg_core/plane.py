@@ -1,9 +1,10 @@
-"""The Gaussian policy's pieces and the advantage-policy plane's statistics, as pure functions.
+"""The advantage-policy plane: its clip lines and rules, point classes, counts, KL estimators and objective split.
 
 Every function here is a plain function of tensors (or numpy arrays): no state, no I/O, no
-logging. Shapes are given as ``[N]`` (one value per roll-out sample) and ``[N, act_dim]``.
-The algorithms' objectives and clip rules are in :mod:`ppg_core.algorithms`; the math is in
-docs/algorithms.md.
+logging. Shapes are given as ``[N]`` (one value per roll-out sample). The algorithms'
+objectives are in :mod:`ppg_core.algorithms`, the Gaussian's log-density, entropy and KL in
+:mod:`ppg_core.gaussian`, a snapshot's statistics in :mod:`ppg_core.diagnostics`; the math is
+in docs/algorithms.md.
 
 Notation (the paper, Section "PPG"): ``d = log pi_theta(a|s) - log pi_old(a|s)`` is the
 log-probability ratio, ``r = exp(d)`` the probability ratio, ``A`` the normalised GAE
@@ -13,80 +14,14 @@ advantage (A-hat).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Final
+from typing import Final
 
 import numpy as np
 import torch
 
-if TYPE_CHECKING:
-    from ppg_core.algorithms import ClipRule
-
-# 0.5 * log(2 * pi * e): the differential entropy of a unit Gaussian, per dimension.
-_HALF_LOG_2PI_E: Final[float] = 0.5 * (1.0 + math.log(2.0 * math.pi))
-_HALF_LOG_2PI: Final[float] = 0.5 * math.log(2.0 * math.pi)
-
-
-# --------------------------------------------------------------------------------------
-# Gaussian policy pieces
-# --------------------------------------------------------------------------------------
-
-
-def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
-    """Log-density of a diagonal Gaussian, summed over action dimensions.
-
-    ``log pi(a|s) = sum_j -z_j^2 / 2 - log sigma_j - log(2 pi) / 2`` with ``z = (a - mu) / sigma``.
-
-    Args:
-        actions: ``[N, act_dim]`` the sampled actions.
-        mean: ``[N, act_dim]`` the policy means.
-        log_std: ``[act_dim]`` or ``[N, act_dim]`` the log standard deviations.
-
-    Returns:
-        ``[N]`` ``log pi(a|s)``.
-    """
-    z = (actions - mean) * torch.exp(-log_std)
-    return -0.5 * z.square().sum(dim=-1) - (log_std.sum(dim=-1) + z.shape[-1] * _HALF_LOG_2PI)
-
-
-def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
-    """Differential entropy per action dimension, averaged over dimensions (and samples).
-
-    This is the scale Spinning Up logs and the paper's Table 1 uses: with the initial
-    ``log_std = -0.5`` it is ``0.5 * log(2 pi e) - 0.5 = 0.919``.
-
-    Args:
-        log_std: ``[act_dim]`` or ``[N, act_dim]``.
-
-    Returns:
-        A scalar tensor.
-    """
-    return (_HALF_LOG_2PI_E + log_std).mean()
-
-
-def gaussian_kl(
-    mean_p: torch.Tensor, log_std_p: torch.Tensor, mean_q: torch.Tensor, log_std_q: torch.Tensor
-) -> torch.Tensor:
-    """Analytic ``KL(p || q)`` between diagonal Gaussians, summed over dimensions, averaged over states.
-
-    The paper's exact KL is ``KL(pi_theta || pi_old)``: pass the current policy as ``p``.
-
-    Args:
-        mean_p, mean_q: ``[N, act_dim]``.
-        log_std_p, log_std_q: ``[act_dim]`` or ``[N, act_dim]``.
-
-    Returns:
-        A scalar tensor, ``>= 0``.
-    """
-    var_ratio = torch.exp(2.0 * (log_std_p - log_std_q))
-    mean_term = (mean_p - mean_q).square() * torch.exp(-2.0 * log_std_q)
-    per_dim = 0.5 * (var_ratio + mean_term - 1.0) - (log_std_p - log_std_q)
-    return per_dim.sum(dim=-1).mean()
-
-
-# --------------------------------------------------------------------------------------
-# The plane's clip lines and KL estimators, from its y values
-# --------------------------------------------------------------------------------------
+from ppg_core.settings import Settings
 
 
 def ppo_clip_lines(clip_ratio: float) -> tuple[float, float]:
@@ -103,11 +38,6 @@ def kl_k1(log_ratio: torch.Tensor) -> torch.Tensor:
 def kl_k3(log_ratio: torch.Tensor) -> torch.Tensor:
     """``mean((r - 1) - d)``: the non-negative, low-variance estimator of KL(pi_old || pi_theta)."""
     return (torch.expm1(log_ratio) - log_ratio).mean()
-
-
-# --------------------------------------------------------------------------------------
-# The advantage-policy plane
-# --------------------------------------------------------------------------------------
 
 
 class PointClass:
@@ -141,7 +71,7 @@ def classify_points(adv: np.ndarray, log_ratio: np.ndarray, *, upper_line: float
 
     Args:
         adv: ``[N]`` advantages. log_ratio: ``[N]`` d values.
-        upper_line, lower_line: the rule's clip lines (``ClipRule.thresholds`` of :mod:`ppg_core.algorithms`).
+        upper_line, lower_line: the rule's clip lines (:attr:`ClipRule.thresholds`).
 
     Returns:
         ``[N]`` uint8 class ids.
@@ -182,7 +112,7 @@ class PlaneCounts:
         return self.q1 + self.q2 + self.q3 + self.q4 + self.axis
 
     def clipped(self, rule: ClipRule) -> tuple[int, int]:
-        """``(upper, lower)`` clipped counts under a rule (:mod:`ppg_core.algorithms`); ``(0, 0)`` for none."""
+        """``(upper, lower)`` clipped counts under a rule (:class:`ClipRule`); ``(0, 0)`` for none."""
         return rule.counted(self)
 
 
@@ -237,3 +167,34 @@ def objective_split(terms: torch.Tensor, adv: torch.Tensor) -> tuple[float, floa
 
 def _host(values: torch.Tensor | np.ndarray) -> np.ndarray:
     return values.detach().cpu().numpy() if isinstance(values, torch.Tensor) else np.asarray(values)
+
+
+@dataclass(frozen=True)
+class ClipRule:
+    """The lines beyond which an algorithm's samples get zero gradient, and their counts.
+
+    Points with ``A >= 0`` above the upper line and points with ``A < 0`` below the lower line
+    are clipped; Q2 and Q4 never are.
+    """
+
+    name: str
+    """For display and for recordings: ``ppg``, ``ppo`` or ``none``."""
+    thresholds: Callable[[Settings], tuple[float, float]]
+    """``settings -> (upper, lower)`` d values of the lines; ``(inf, -inf)`` for no clipping."""
+    counted: Callable[[PlaneCounts], tuple[int, int]]
+    """``counts -> (upper, lower)`` clipped counts of a snapshot."""
+
+
+PPG_CLIP = ClipRule(
+    "ppg",
+    thresholds=lambda settings: (settings.upper, settings.lower),  # d = u_b and d = l_b
+    counted=lambda counts: (counts.ppg_clip_upper, counts.ppg_clip_lower),
+)
+PPO_CLIP = ClipRule(
+    "ppo",
+    thresholds=lambda settings: ppo_clip_lines(settings.clip_ratio),  # d = log(1 + eps) and d = log(1 - eps)
+    counted=lambda counts: (counts.ppo_clip_upper, counts.ppo_clip_lower),
+)
+NO_CLIP = ClipRule("none", thresholds=lambda settings: (math.inf, -math.inf), counted=lambda counts: (0, 0))
+CLIP_RULES: Mapping[str, ClipRule] = {rule.name: rule for rule in (PPG_CLIP, PPO_CLIP, NO_CLIP)}
+"""By name, for reading a recording's rule back."""

@@ -6,11 +6,11 @@ is written before every check has passed. Every serving command takes the same s
 Ctrl-C, SIGTERM or ``--serve-secs`` stop every server it started, and the exit code is 0
 (130 when a training run is interrupted, 3 when an env worker process died under it, 4 when its
 run folder could not be written: one line on stderr says what happened, and ``--resume``
-continues from the last checkpoint).
+continues from the last checkpoint; :mod:`app.exit_codes` defines them all).
 
-About 380 lines, over the house's 350: the four interactive commands' dataclasses, their flags
-documented field by field for ``--help``, and their checks of bad input read best side by side
-(grid, eval and report have theirs in :mod:`app.experiments.commands`).
+The four interactive commands' dataclasses, their flags documented field by field for
+``--help``, and their checks of bad input are here side by side; grid, eval and report have
+theirs in :mod:`app.experiments.commands`.
 """
 
 from __future__ import annotations
@@ -26,12 +26,9 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import tyro
 
+from app.exit_codes import EXIT_ENV_WORKER_DIED, EXIT_INTERRUPTED, EXIT_OK, EXIT_RUN_FOLDER
 from app.experiments.commands import EvalCommand, GridCommand, ReportCommand
 from app.serving import (
-    EXIT_ENV_WORKER_DIED,
-    EXIT_INTERRUPTED,
-    EXIT_OK,
-    EXIT_RUN_FOLDER,
     ServeError,
     ServeOptions,
     Server,

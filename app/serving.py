@@ -25,14 +25,9 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import NoReturn, Protocol
 
+from app.exit_codes import EXIT_BAD_INPUT, EXIT_OK
+
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
-EXIT_OK = 0
-EXIT_BAD_INPUT = 2
-EXIT_ENV_WORKER_DIED = 3
-"""A training run stopped because an env worker process died (its last checkpoint resumes)."""
-EXIT_RUN_FOLDER = 4
-"""A training run stopped because its folder could not be written (full, read-only); nothing is half-written."""
-EXIT_INTERRUPTED = 130
 CLEAN_UP_SECS = 30.0
 """How long stopping the servers may take before the process exits anyway."""
 

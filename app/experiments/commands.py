@@ -16,6 +16,7 @@ from types import FrameType
 
 import tyro
 
+from app.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED_RUNS, EXIT_INTERRUPTED
 from app.experiments.manifest import (
     GridInputError,
     GridSpec,
@@ -27,9 +28,6 @@ from app.experiments.manifest import (
 )
 from ppg_core.config import ConfigError, TrainConfig, usable_cores
 
-EXIT_FAILED_RUNS = 1
-EXIT_BAD_INPUT = 2
-EXIT_INTERRUPTED = 130
 BULLET_ENVS = ("AntBulletEnv-v0", "HalfCheetahBulletEnv-v0", "HopperBulletEnv-v0", "Walker2DBulletEnv-v0")
 
 

@@ -207,6 +207,7 @@ class QueuedObserver(BaseObserver):
         self.inner = inner
         self.dropped = 0
         self._unreported_drops = 0
+        self._failed_methods: set[str] = set()
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=max_queued)
         self._thread = threading.Thread(target=self._drain, name=f"observer-{type(inner).__name__}", daemon=True)
         self._thread.start()
@@ -218,8 +219,13 @@ class QueuedObserver(BaseObserver):
                 return
             try:
                 getattr(self.inner, method)(record) if record is not None else getattr(self.inner, method)()
-            except Exception:  # a broken viewer must not stop training; say so once per record
-                logger.exception("observer %s failed in %s", type(self.inner).__name__, method)
+            except Exception as error:  # a broken viewer must not stop training: one line, once per method
+                if method not in self._failed_methods:
+                    self._failed_methods.add(method)
+                    logger.warning(
+                        "observer %s failed in %s (%s: %s); training goes on without it there",
+                        type(self.inner).__name__, method, type(error).__name__, error,
+                    )  # fmt: skip
 
     def _put_always(self, method: str, record: Any) -> None:
         self._queue.put((method, record))  # blocks only if the viewer is far behind on scalars

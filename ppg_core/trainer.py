@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import importlib.metadata
+import logging
 import math
 import queue
 import time
@@ -49,6 +50,8 @@ from ppg_core.records import (
 from ppg_core.rollout import EpisodeTracker, NonFiniteError, collect_rollout
 from ppg_core.run_files import RunFiles, RunFolderError
 from ppg_core.vector_env import EnvWorkerDied, VectorEnv
+
+logger = logging.getLogger(__name__)
 
 RunStatus = Literal["finished", "stopped", "non_finite", "env_worker_died", "run_folder"]
 
@@ -123,6 +126,8 @@ class Trainer:
         self.resumed = resume
         self.control.attach(self.settings)
         self._notes: queue.SimpleQueue[tuple[EventKind, str]] = queue.SimpleQueue()
+        self._failed_observers: set[tuple[int, str]] = set()
+        """(observer, method) pairs that raised and were said once (:meth:`_tell`)."""
 
     # ---- checkpoints -----------------------------------------------------------------------
 
@@ -144,11 +149,26 @@ class Trainer:
 
     # ---- telling observers -----------------------------------------------------------------
 
+    def _tell(self, method: str, *record: object) -> None:
+        """Call ``method`` of every observer. An observer watches and never ends a run: one that
+        raises is said in one line (once per observer and method, on the ``ppg_core`` logger)
+        and training goes on; the others are still told."""
+        for observer in self.observers:
+            try:
+                getattr(observer, method)(*record)
+            except Exception as error:
+                key = (id(observer), method)
+                if key not in self._failed_observers:
+                    self._failed_observers.add(key)
+                    logger.warning(
+                        "observer %s failed in %s (%s: %s); training goes on without it there",
+                        type(observer).__name__, method, type(error).__name__, error,
+                    )  # fmt: skip
+
     def _event(self, kind: EventKind, message: str, iteration: int = 0, *, epoch: int | None = None) -> None:
         event = EventRecord(self.update, self.epoch if epoch is None else epoch, iteration, kind, message)
         self.files.append_event(event)
-        for observer in self.observers:
-            observer.on_event(event)
+        self._tell("on_event", event)
 
     def note(self, kind: EventKind, message: str) -> None:
         """Record an event that happened to a part of the app (a lost live view), from any
@@ -177,8 +197,7 @@ class Trainer:
             versions=self.versions,
             settings=self.settings,
         )
-        for observer in self.observers:
-            observer.on_run_start(info)
+        self._tell("on_run_start", info)
         envs: VectorEnv | None = None
         status: RunStatus = "finished"
         reason = ""
@@ -211,8 +230,7 @@ class Trainer:
         finally:
             if envs is not None:
                 envs.close()
-            for observer in self.observers:
-                observer.on_run_end()
+            self._tell("on_run_end")
             self._record_notes()  # what the observers said while ending
         return RunResult(status, self.epoch, self.files.run_dir, reason)
 
@@ -351,8 +369,7 @@ class Trainer:
                 f"saved {path.parent.name}/epoch_{self.epoch:05d}.pt after epoch {self.epoch - 1}",
                 epoch=self.epoch - 1,
             )
-        for observer in self.observers:
-            observer.on_epoch(record)
+        self._tell("on_epoch", record)
         return rollout.last_observations
 
     def _clip_fraction(self, stats: PlaneStatistics) -> float:
@@ -377,8 +394,7 @@ class Trainer:
                 settings=settings,
             )
             self.update += 1
-            for observer in self.observers:
-                observer.on_iteration(record)
+            self._tell("on_iteration", record)
             if snapshot.early_stop:
                 message = (
                     f"k1 KL {snapshot.stats.kl_k1:.4f} > target {settings.target_kl} at iteration {snapshot.iteration}"

@@ -244,3 +244,29 @@ def test_ctrl_c_while_a_worker_is_being_spawned_ends_every_worker(monkeypatch: p
     while (left := child_processes() - before) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not left, f"worker processes left (not ended, or not reaped): {sorted(left)}"
+
+
+class Broken(Recorder):
+    """An observer with a bug in two of its methods."""
+
+    def on_iteration(self, record) -> None:
+        raise ValueError("a plotting bug")
+
+    def on_epoch(self, record) -> None:
+        raise KeyError("epoch")
+
+
+@pytest.mark.parametrize("queued", [False, True])
+def test_an_observer_that_raises_is_said_once_and_the_run_goes_on(
+    tmp_path: Path, recorder, caplog: pytest.LogCaptureFixture, queued: bool
+) -> None:
+    broken = QueuedObserver(Broken()) if queued else Broken()
+    with caplog.at_level("WARNING"):
+        result = Trainer(small(), run_dir=tmp_path / "run", observers=[broken, recorder]).run()
+    assert result.status == "finished" and len(recorder.epochs) == 2, "the run and the other observers go on"
+    lines = [record.getMessage() for record in caplog.records if "failed in" in record.getMessage()]
+    assert sorted(lines) == [
+        "observer Broken failed in on_epoch (KeyError: 'epoch'); training goes on without it there",
+        "observer Broken failed in on_iteration (ValueError: a plotting bug); training goes on without it there",
+    ], "one line per method, however often it raised"
+    assert all(record.exc_info is None for record in caplog.records), "no traceback"

@@ -2,6 +2,11 @@
 
 A random policy returns about 28 on InvertedPendulumBulletEnv-v0 (one reward per step
 balanced); a learning one passes 150 within 12 epochs of 2000 steps (24k env steps).
+
+Another CPU rounds the same seed's run differently, so it follows another trajectory: the
+threshold is a property of learning, not of one trajectory. On one machine (2026-12-17), seeds
+10000, 1 and 2 of each algorithm reached a best epoch mean of 203 to 554 within the 12 epochs
+(first above 150 at epoch 7 to 9), so a CPU that takes this seed elsewhere still passes.
 """
 
 from __future__ import annotations

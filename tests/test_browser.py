@@ -256,6 +256,7 @@ def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> Non
             field = first.locator(
                 f"xpath=//*[contains(., '{label}') and not(*[contains(., '{label}')])]/following::input[1]"
             )
+            first.bring_to_front()  # a background tab's page may be throttled; type where the user is
             field.fill("-0.5")
             field.press("Enter")
             first.get_by_role("button", name="apply").click()
@@ -300,8 +301,15 @@ def test_lesson_page_teaches(tmp_path: Path) -> None:
             page.goto(match.group(1))
             expect(page.get_by_text("1 of 6: The four quadrants").first).to_be_visible(timeout=60_000)
             expect(page.get_by_text("PPG iteration 80: Q1").first).to_be_visible(timeout=60_000)
-            page.wait_for_timeout(2000)
-            image = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
+            # viser fades a new scene in (about 2 s with a GPU, several in software WebGL): wait for
+            # the class colours themselves rather than a fixed time.
+            deadline = time.monotonic() + 45
+            while True:
+                image = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
+                drawn = class_coloured_pixels(image) >= 200 and class_coloured_pixels(image[:, :1000]) >= 2000
+                if drawn or time.monotonic() > deadline:
+                    break
+                page.wait_for_timeout(1000)
             assert class_coloured_pixels(image) >= 200, "the lesson's plane is not drawn"
             assert class_coloured_pixels(image[:, :1000]) >= 2000, "the large plane in the 3D canvas is not drawn"
             page.screenshot(path=str(ARTIFACTS / "lesson.png"))

@@ -236,9 +236,15 @@ def test_ctrl_c_while_a_worker_is_being_spawned_ends_every_worker(monkeypatch: p
             signal.raise_signal(signal.SIGINT)
 
     monkeypatch.setattr(popen_spawn_posix.Popen, "_launch", launch_then_interrupt)
+    # Ctrl-C as a terminal delivers it: a test runner started in the background (nohup, a CI
+    # job without a terminal) may have inherited SIGINT ignored, and then nothing would arrive.
+    previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     before = child_processes()
-    with pytest.raises(KeyboardInterrupt):
-        VectorEnv("Pendulum-v1", 200, [1, 2, 3, 4], workers=2)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            VectorEnv("Pendulum-v1", 200, [1, 2, 3, 4], workers=2)
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
     assert len(launched) == 2
     deadline = time.monotonic() + 10
     while (left := child_processes() - before) and time.monotonic() < deadline:

@@ -250,20 +250,22 @@ def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> Non
             expect(first.get_by_text("InvertedPendulumBulletEnv-v0").first).to_be_visible(timeout=60_000)
             expect(first.get_by_text("clipped upper").first).to_be_visible(timeout=60_000)
             first.locator("canvas").first.wait_for(timeout=30_000)
+            # Pausing in one browser shows in the other. Pause first: while the run goes on the
+            # panel re-lays itself out a few times a second (new epochs, counts), so an element may
+            # never hold still long enough for Playwright's actionability checks.
+            first.bring_to_front()
+            first.get_by_role("button", name="pause").click(force=True)
+            expect(second.get_by_text("status: paused").first).to_be_visible(timeout=15_000)
             # A bound of the wrong sign is refused in the page, and nothing is applied.
             # viser breaks "u_b" with a <wbr>: find the innermost element holding the label text.
             label = "upper bound (> 0)"
             field = first.locator(
                 f"xpath=//*[contains(., '{label}') and not(*[contains(., '{label}')])]/following::input[1]"
             )
-            first.bring_to_front()  # a background tab's page may be throttled; type where the user is
             field.fill("-0.5")
             field.press("Enter")
             first.get_by_role("button", name="apply").click()
             expect(first.get_by_text("refused, nothing changed").first).to_be_visible(timeout=15_000)
-            # Pausing in one browser shows in the other.
-            first.get_by_role("button", name="pause").click()
-            expect(second.get_by_text("status: paused").first).to_be_visible(timeout=15_000)
             first.screenshot(path=str(ARTIFACTS / "control_room.png"), full_page=True)
             # The robot is drawn in the 3D scene from its body poses (the panel covers the right side).
             scene = np.asarray(Image.open(io.BytesIO(first.screenshot())).convert("RGB"))[:, :900]

@@ -2,15 +2,15 @@
 
 Bad input gets one line on stderr naming the problem and the fix, and exit code 2; nothing
 is written before every check has passed. Every serving command takes the same serve options
-(:class:`app.serving.ServeOptions`) and ends the same way (:func:`app.serving.serve_until_done`):
+(:class:`ppg_viz.serving.ServeOptions`) and ends the same way (:func:`ppg_viz.serving.serve_until_done`):
 Ctrl-C, SIGTERM or ``--serve-secs`` stop every server it started, and the exit code is 0
 (130 when a training run is interrupted, 3 when an env worker process died under it, 4 when its
 run folder could not be written: one line on stderr says what happened, and ``--resume``
-continues from the last checkpoint; :mod:`app.exit_codes` defines them all).
+continues from the last checkpoint; :mod:`ppg_viz.exit_codes` defines them all).
 
 The four interactive commands' dataclasses, their flags documented field by field for
 ``--help``, and their checks of bad input are here side by side; grid, eval and report have
-theirs in :mod:`app.experiments.commands`.
+theirs in :mod:`ppg_viz.experiments.commands`.
 """
 
 from __future__ import annotations
@@ -26,9 +26,13 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import tyro
 
-from app.exit_codes import EXIT_ENV_WORKER_DIED, EXIT_INTERRUPTED, EXIT_OK, EXIT_RUN_FOLDER
-from app.experiments.commands import EvalCommand, GridCommand, ReportCommand
-from app.serving import (
+from ppg_core.config import ConfigError, TrainConfig
+from ppg_core.envs import EnvError, check_env_id
+from ppg_core.run_files import RunFiles, RunFolderError, default_run_dir
+
+from .exit_codes import EXIT_ENV_WORKER_DIED, EXIT_INTERRUPTED, EXIT_OK, EXIT_RUN_FOLDER
+from .experiments.commands import EvalCommand, GridCommand, ReportCommand
+from .serving import (
     ServeError,
     ServeOptions,
     Server,
@@ -39,14 +43,12 @@ from app.serving import (
     serve_until_done,
     stop_all,
 )
-from ppg_core.config import ConfigError, TrainConfig
-from ppg_core.envs import EnvError, check_env_id
-from ppg_core.run_files import RunFiles, RunFolderError, default_run_dir
 
 if TYPE_CHECKING:
-    from app.rerun.viewer import RerunWebViewer
     from ppg_core.records import EventKind
     from ppg_core.trainer import Trainer
+
+    from .rerun.viewer import RerunWebViewer
 
 COMMANDS = ("train", "replay", "open", "demo", "grid", "eval", "report")
 
@@ -88,7 +90,7 @@ def start_viewer(
     serve: ServeOptions, ports: RerunPorts, *, files: list[Path] | None = None, hint: str = ""
 ) -> RerunWebViewer:
     """Start rerun's web viewer where the options say, saying so when it is not loopback."""
-    from app.rerun.viewer import RerunWebViewer
+    from .rerun.viewer import RerunWebViewer
 
     warn_if_public(serve.host)
     ports.check()
@@ -158,16 +160,17 @@ class TrainCommand:
         return run_dir
 
     def run(self) -> int:
-        from app.rerun.live import LiveView, quiet_rerun_logs
+        from .rerun.live import LiveView, quiet_rerun_logs
 
         quiet_rerun_logs()  # before rerun's bindings load: they read RUST_LOG once
-        from app.progress import TerminalProgress
-        from app.rerun.recorder import PlaneBudget, RerunRecorder
-        from app.robot import RobotRenderer
         from ppg_core.control import Control
         from ppg_core.records import QueuedObserver
         from ppg_core.settings import KeepSchedule
         from ppg_core.trainer import Trainer
+
+        from .progress import TerminalProgress
+        from .rerun.recorder import PlaneBudget, RerunRecorder
+        from .robot import RobotRenderer
 
         self.ports.check()  # with --no-viewer too: bad input is said before anything starts
         config, run_dir = self.config, self.check()
@@ -182,7 +185,7 @@ class TrainCommand:
         observers: list[Any] = [TerminalProgress()]
         room = None
         if self.control_room:
-            from app.viser.control_room import ControlRoom
+            from .viser.control_room import ControlRoom
 
             try:
                 room = ControlRoom(control, host=self.serve.host, port=self.control_port)
@@ -263,8 +266,8 @@ class ReplayCommand:
     ports: tyro.conf.OmitArgPrefixes[RerunPorts] = dataclasses.field(default_factory=RerunPorts)
 
     def run(self) -> int:
-        from app.rerun.compact import compacted_copy
-        from app.rerun.rrd import RrdError, check_rrd, readable_path
+        from .rerun.compact import compacted_copy
+        from .rerun.rrd import RrdError, check_rrd, readable_path
 
         if not self.files:
             fail("give at least one .rrd file: ppg-viz replay runs/<run>/run.rrd")
@@ -310,7 +313,7 @@ class OpenCommand:
     torch's threads spinning against it for the same cores made re-runs many times slower (docs/benchmarks.md)."""
 
     def run(self) -> int:
-        from app.viser.open_run import RunBrowser, check_run_dir
+        from .viser.open_run import RunBrowser, check_run_dir
 
         try:
             check_run_dir(self.run_dir)
@@ -341,7 +344,7 @@ class DemoCommand:
     torch's threads spinning against it for the same cores made re-runs many times slower (docs/benchmarks.md)."""
 
     def run(self) -> int:
-        from app.lessons import lesson_by_key, lesson_list, load_demo_batch
+        from .lessons import lesson_by_key, lesson_list, load_demo_batch
 
         if self.list:
             print(lesson_list())
@@ -355,8 +358,8 @@ class DemoCommand:
         try:
             batch = load_demo_batch()
         except ConfigError as error:
-            fail(f"{error} (regenerate it with: python -m app.lessons.make_demo_batch)")
-        from app.lessons.page import DemoRoom
+            fail(f"{error} (regenerate it with: python -m ppg_viz.lessons.make_demo_batch)")
+        from .lessons.page import DemoRoom
 
         warn_if_public(self.serve.host)
         room = DemoRoom(batch, host=self.serve.host, port=self.port, lesson=self.lesson)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import NoReturn, Protocol
 
-from app.exit_codes import EXIT_BAD_INPUT, EXIT_OK
+from .exit_codes import EXIT_BAD_INPUT, EXIT_OK
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 CLEAN_UP_SECS = 30.0

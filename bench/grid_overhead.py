@@ -1,6 +1,6 @@
 """The same short run alone and inside a one-run grid, side by side in one run of this script.
 
-Alone: the grid's own task body (:func:`app.experiments.grid.train_run`) in a fresh process,
+Alone: the grid's own task body (:func:`ppg_viz.experiments.grid.train_run`) in a fresh process,
 no Ray, with ``OMP_NUM_THREADS=1`` as Ray gives a 1-CPU task. In the grid: ``ppg-viz grid``
 with that run only, one CPU per run (the same: num_workers 1, torch_threads 1). Each pair runs
 back to back, alternating order.
@@ -26,7 +26,7 @@ from pathlib import Path
 import tyro
 
 PPG_VIZ = str(Path(sys.executable).parent / "ppg-viz")
-ALONE = "import sys, json; from app.experiments.grid import train_run; train_run(json.loads(sys.argv[1]), 'bench')"
+ALONE = "import sys, json; from ppg_viz.experiments.grid import train_run; train_run(json.loads(sys.argv[1]), 'bench')"
 
 
 def run_wall_secs(run_dir: Path) -> float:

@@ -72,7 +72,7 @@ def main() -> None:
         return
     with tempfile.TemporaryDirectory() as folder:
         run_dir = Path(folder) / "run"
-        command = [sys.executable, "-m", "app.cli", "train", "--env", args.env, "--total-steps", str(args.total_steps),
+        command = [sys.executable, "-m", "ppg_viz.cli", "train", "--env", args.env, "--total-steps", str(args.total_steps),
                    "--no-viewer", "--out", str(run_dir), *extra]  # fmt: skip
         subprocess.run(command, check=True)
         measure(run_dir)

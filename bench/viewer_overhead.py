@@ -20,12 +20,12 @@ from pathlib import Path
 
 import tyro
 
-from app.rerun.recorder import RerunRecorder
-from app.rerun.viewer import RerunWebViewer
-from app.robot import RobotRenderer
 from ppg_core.config import TrainConfig
 from ppg_core.records import QueuedObserver
 from ppg_core.trainer import Trainer
+from ppg_viz.rerun.recorder import RerunRecorder
+from ppg_viz.rerun.viewer import RerunWebViewer
+from ppg_viz.robot import RobotRenderer
 
 
 def run(config: TrainConfig, *, live: bool) -> float:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from app.lessons import LESSONS, load_demo_batch
+from ppg_viz.lessons import LESSONS, load_demo_batch
 
 PAPER_BOUNDS = {"upper": 0.2, "lower": -0.2}
 

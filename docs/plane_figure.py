@@ -26,9 +26,9 @@ import tyro
 from matplotlib.axes import Axes
 from matplotlib.lines import Line2D
 
-from app.palette import CLASS_COLOURS, CLIP_LINE, CLIP_REGION, Rgba
 from ppg_core.plane import PointClass, classify_points
 from ppg_core.whatif import load_kept_epoch, rerun_epoch
+from ppg_viz.palette import CLASS_COLOURS, CLIP_LINE, CLIP_REGION, Rgba
 
 
 @dataclass(frozen=True)

@@ -82,6 +82,11 @@ class IterationRecord:
     """The last snapshot of the epoch (after the last step)."""
     settings: Settings
     """The settings in force (bounds, target), so the snapshot can be classified alone."""
+    pass_index: int | None = None
+    """For a loop that steps on minibatches (Stable-Baselines3, CleanRL): the pass over the
+    roll-out (their "epoch"); None for ppg-viz's own full-batch iterations."""
+    minibatch: int | None = None
+    """For such a loop: the gradient steps taken in this roll-out so far."""
 
     @property
     def advantages(self) -> np.ndarray:

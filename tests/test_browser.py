@@ -41,7 +41,7 @@ pytestmark = pytest.mark.skipif(
 
 def start(*args: str) -> tuple[subprocess.Popen[str], str]:
     process = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", *args],
+        [sys.executable, "-m", "ppg_viz.cli", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -71,8 +71,8 @@ def stop(process: subprocess.Popen[str]) -> None:
 
 def class_coloured_pixels(image: np.ndarray) -> int:
     """Pixels drawn in one of the plane's quadrant colours (within a small tolerance)."""
-    from app.palette import CLASS_COLOURS
     from ppg_core.plane import PointClass
+    from ppg_viz.palette import CLASS_COLOURS
 
     total = 0
     for class_id in (PointClass.Q1, PointClass.Q2, PointClass.Q3, PointClass.Q4):
@@ -111,7 +111,7 @@ def screenshot_of_viewer(
 
 def class_pixels(image: np.ndarray, class_id: int, tolerance: int = 12) -> np.ndarray:
     """Mask of the pixels drawn in one class's colour."""
-    from app.palette import CLASS_COLOURS
+    from ppg_viz.palette import CLASS_COLOURS
 
     colour = np.array(CLASS_COLOURS[class_id][:3], dtype=np.int16)
     return np.abs(image.astype(np.int16) - colour).max(axis=-1) <= tolerance
@@ -122,7 +122,7 @@ def a_dot_of(image: np.ndarray, class_id: int, *, clearance: int = 5) -> tuple[i
     another class and no dark line within ``clearance`` pixels (a click there picks this point), or None.
 
     The dots are about 3 pixels wide and antialiased, hence the looser colour tolerance."""
-    from app.palette import CLASS_COLOURS
+    from ppg_viz.palette import CLASS_COLOURS
 
     mask = class_pixels(image, class_id, tolerance=30)
     others = image.max(axis=-1) < 160  # axes, ticks, clip lines and labels: a click there may pick them
@@ -206,7 +206,7 @@ def test_live_view_of_a_training_run(tmp_path: Path) -> None:
 def test_replay_of_a_saved_file(tmp_path: Path) -> None:
     run = tmp_path / "run"
     done = subprocess.run(
-        [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "2", "--steps-per-epoch", "400",
+        [sys.executable, "-m", "ppg_viz.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "2", "--steps-per-epoch", "400",
          "--num-envs", "2", "--no-viewer", "--robot-every", "1", "--robot-frames", "10", "--out", str(run),
          *port_flags("--control-port")],
         capture_output=True, text=True, timeout=300,
@@ -220,6 +220,23 @@ def test_replay_of_a_saved_file(tmp_path: Path) -> None:
     assert_shows_the_plane(image)
 
 
+def test_replay_of_a_stable_baselines3_run(tmp_path: Path) -> None:
+    """An SB3 PPO run recorded by the callback replays with the live view's layout: PPO's lines,
+    PPG's faint, the quadrant colours."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    from ppg_viz.sb3 import PlaneCallback
+
+    model = sb3.PPO("MlpPolicy", "Pendulum-v1", n_steps=256, batch_size=64, n_epochs=4, learning_rate=3e-3, seed=0,
+                    device="cpu")  # fmt: skip
+    model.learn(512, callback=PlaneCallback(tmp_path / "sb3"))
+    process, url = start("replay", str(tmp_path / "sb3" / "run.rrd"), "--no-open", *port_flags("--port", "--web-port"))
+    try:
+        image = screenshot_of_viewer(url, "replay-sb3")
+    finally:
+        stop(process)
+    assert_shows_the_plane(image)
+
+
 CONTROL_URL = re.compile(r"control room: (http://127\.0\.0\.1:\d+/)")
 
 
@@ -227,7 +244,7 @@ def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> Non
     from playwright.sync_api import expect, sync_playwright
 
     process = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "400",
+        [sys.executable, "-m", "ppg_viz.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "400",
          "--steps-per-epoch", "400", "--num-envs", "2", "--no-viewer", "--robot-every", "1", "--robot-frames", "30",
          "--control-port", str(free_port()),
          "--out", str(tmp_path / "run")],
@@ -289,7 +306,7 @@ def test_lesson_page_teaches(tmp_path: Path) -> None:
     from playwright.sync_api import expect, sync_playwright
 
     process = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "demo", "--no-open", "--port", str(free_port())],
+        [sys.executable, "-m", "ppg_viz.cli", "demo", "--no-open", "--port", str(free_port())],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )  # fmt: skip
     try:

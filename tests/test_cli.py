@@ -33,7 +33,7 @@ def ppg_viz(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str
     another program's)."""
     ports = port_flags("--control-port") if args[:1] == ("train",) else []
     return subprocess.run(
-        [sys.executable, "-m", "app.cli", *args, *ports], capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "ppg_viz.cli", *args, *ports], capture_output=True, text=True, timeout=timeout
     )
 
 
@@ -92,7 +92,7 @@ def test_resume_checks_env_algo_and_checkpoint(tmp_path: Path) -> None:
 
 def test_sigkill_then_resume_loses_at_most_the_epoch_in_flight(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    command = [sys.executable, "-m", "app.cli", "train", *ENV, *FAST, "--epochs", "200", "--out", str(out)]
+    command = [sys.executable, "-m", "ppg_viz.cli", "train", *ENV, *FAST, "--epochs", "200", "--out", str(out)]
     process = subprocess.Popen(
         [*command, *port_flags("--control-port")],
         stdout=subprocess.DEVNULL,
@@ -125,7 +125,7 @@ def test_a_run_interrupted_in_its_first_epoch_names_no_kept_epoch(tmp_path: Path
     flags = [*ENV, "--steps-per-epoch", "200000", "--num-envs", "2", "--epochs", "1", "--no-viewer", "--no-robot"]
     with stdout.open("w") as output:
         process = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "train", *flags, "--out", str(tmp_path / "run"),
+            [sys.executable, "-m", "ppg_viz.cli", "train", *flags, "--out", str(tmp_path / "run"),
              *port_flags("--control-port")],
             stdout=output, stderr=subprocess.PIPE, text=True, start_new_session=True,
         )  # fmt: skip
@@ -197,7 +197,7 @@ def test_the_rerun_servers_memory_limit_is_checked_and_given_to_the_server(tmp_p
     bad = ppg_viz("train", *ENV, *FAST, "--epochs", "1", "--out", str(out), "--server-memory-limit", "lots")
     assert_bad_input(bad, "--server-memory-limit 'lots'", "4GB", "25%")
     assert not out.exists()
-    from app.rerun.viewer import RerunWebViewer
+    from ppg_viz.rerun.viewer import RerunWebViewer
 
     grpc_port, web_port = free_ports(2)
     with RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port, memory_limit="300MB") as viewer:

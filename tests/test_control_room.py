@@ -7,12 +7,12 @@ import socket
 
 import numpy as np
 
-from app.serving import port_is_free, wait_for_port_free
-from app.viser.control_room import ControlRoom, record_lines
-from app.viser.plane_plot import plane_columns
 from ppg_core.config import TrainConfig
 from ppg_core.control import Control
 from ppg_core.plane import PointClass
+from ppg_viz.serving import port_is_free, wait_for_port_free
+from ppg_viz.viser.control_room import ControlRoom, record_lines
+from ppg_viz.viser.plane_plot import plane_columns
 
 from .conftest import Recorder, free_port
 
@@ -91,7 +91,10 @@ def test_epoch_updates_run_on_the_page_thread_not_the_trainers(tmp_path) -> None
         config = TrainConfig(env="InvertedPendulumBulletEnv-v0", epochs=1, steps_per_epoch=200, num_envs=1,
                              max_iterations=2, value_iterations=1)  # fmt: skip
         Trainer(config, run_dir=tmp_path / "run", observers=[recorder, room]).run()
-        assert room.lab is not None
+        deadline = time.monotonic() + 10  # the lab is made on the page's thread, maybe after the run returned
+        while room.lab is None:
+            assert time.monotonic() < deadline, "the run's start never reached the page"
+            time.sleep(0.05)
         ran_on: list[str] = []
 
         def slow_refresh() -> None:

@@ -8,10 +8,10 @@ import time
 
 import pytest
 
-from app.lessons import LESSONS, load_demo_batch
-from app.lessons.page import DemoRoom
-from app.serving import port_is_free, wait_for_port_free
 from ppg_core.plane import plane_counts
+from ppg_viz.lessons import LESSONS, load_demo_batch
+from ppg_viz.lessons.page import DemoRoom
+from ppg_viz.serving import port_is_free, wait_for_port_free
 
 from .conftest import free_port
 
@@ -99,8 +99,8 @@ def test_the_ppo_lesson_marks_where_the_rules_disagree(room: DemoRoom) -> None:
 
 
 def test_list_and_a_bad_lesson_from_the_command_line() -> None:
-    listing = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--list"], capture_output=True, text=True)
+    listing = subprocess.run([sys.executable, "-m", "ppg_viz.cli", "demo", "--list"], capture_output=True, text=True)
     assert listing.returncode == 0
     assert [line.split(":")[0] for line in listing.stdout.splitlines()] == [lesson.key for lesson in LESSONS]
-    bad = subprocess.run([sys.executable, "-m", "app.cli", "demo", "--lesson", "nope"], capture_output=True, text=True)
+    bad = subprocess.run([sys.executable, "-m", "ppg_viz.cli", "demo", "--lesson", "nope"], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--list" in bad.stderr

@@ -312,7 +312,7 @@ def test_training_on_a_folder_gone_read_only_stops_with_a_whole_checkpoint(disk:
 
 
 def ppg_viz(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "ppg_viz.cli", *args], capture_output=True, text=True, timeout=300)
 
 
 def test_ppg_viz_train_on_a_folder_made_immutable_mid_run_says_one_line(disk: Path) -> None:

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from app.experiments.commands import EvalCommand, evaluate
-from app.experiments.eval import evaluate_run
 from ppg_core.config import TrainConfig
 from ppg_core.trainer import Trainer
+from ppg_viz.experiments.commands import EvalCommand, evaluate
+from ppg_viz.experiments.eval import evaluate_run
 
 
 @pytest.fixture(scope="module")

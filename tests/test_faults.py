@@ -49,7 +49,7 @@ def live_ports() -> list[str]:
 
 def start_train(*args: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "train", *FAST, *args],
+        [sys.executable, "-m", "ppg_viz.cli", "train", *FAST, *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -115,7 +115,7 @@ def test_killing_an_env_worker_stops_the_run_with_one_line_and_resume_continues(
         [
             sys.executable,
             "-m",
-            "app.cli",
+            "ppg_viz.cli",
             "train",
             "--resume",
             str(run_dir),
@@ -135,7 +135,7 @@ def test_killing_an_env_worker_stops_the_run_with_one_line_and_resume_continues(
 def start_logged(folder: Path, *args: str, fast: list[str] = FAST) -> subprocess.Popen[str]:
     """``ppg-viz train`` with its stdout and stderr in files of ``folder`` (read while it runs)."""
     return subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "train", *fast, *args],
+        [sys.executable, "-m", "ppg_viz.cli", "train", *fast, *args],
         stdout=(folder / "stdout.txt").open("w"),
         stderr=(folder / "stderr.txt").open("w"),
         text=True,
@@ -164,8 +164,8 @@ def our_lines(folder: Path) -> list[str]:
 def epochs_on_server(grpc_url: str, save_to: Path, last_epoch: int, timeout_secs: float = 60) -> set[int]:
     """The epochs a rerun server holds, read by a real client of it (``rerun --save FILE URL``
     saves what the server sends a newly connected viewer): waits until ``last_epoch`` came."""
-    from app.rerun.rrd import RrdError, read_run
-    from app.rerun.viewer import rerun_executable
+    from ppg_viz.rerun.rrd import RrdError, read_run
+    from ppg_viz.rerun.viewer import rerun_executable
 
     client = subprocess.Popen(
         [rerun_executable(), "--save", str(save_to), grpc_url],
@@ -199,7 +199,7 @@ def stop_serving(process: subprocess.Popen[str]) -> None:
 
 
 def assert_complete(run_dir: Path, epochs: int) -> None:
-    from app.rerun.rrd import check_rrd, read_run
+    from ppg_viz.rerun.rrd import check_rrd, read_run
 
     assert len((run_dir / "progress.csv").read_text().splitlines()) == epochs + 1
     assert not check_rrd(run_dir / "run.rrd").truncated

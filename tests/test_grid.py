@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from app.experiments.commands import GridCommand, RunFlags, grid
+from ppg_viz.experiments.commands import GridCommand, RunFlags, grid
 
 from .conftest import free_port, free_ports
 
@@ -70,8 +70,8 @@ def test_tiny_grid_on_local_ray_then_skips_finished_runs(tmp_path: Path) -> None
 
 
 def task_pid(run_dir: Path) -> int | None:
-    """The process id the run's task wrote into its marker (app.experiments.grid.TASK_MARKER)."""
-    from app.experiments.grid import TASK_MARKER
+    """The process id the run's task wrote into its marker (ppg_viz.experiments.grid.TASK_MARKER)."""
+    from ppg_viz.experiments.grid import TASK_MARKER
 
     lines = (run_dir / TASK_MARKER).read_text().split() if (run_dir / TASK_MARKER).is_file() else []
     return int(lines[1]) if len(lines) == 2 else None
@@ -126,8 +126,8 @@ def test_interrupted_grid_resumes_only_the_missing_runs(tmp_path: Path, signal_n
 
 def test_a_run_that_fails_twice_is_reported_and_left_out_of_the_report(tmp_path: Path) -> None:
     """A real failure: seed 2's run folder path is taken by a file, so its task cannot make the folder."""
-    from app.experiments.commands import ReportCommand, grid_spec, report
-    from app.experiments.manifest import Manifest
+    from ppg_viz.experiments.commands import ReportCommand, grid_spec, report
+    from ppg_viz.experiments.manifest import Manifest
 
     out = tmp_path / "grid"
     out.mkdir()
@@ -314,7 +314,7 @@ def test_an_address_that_accepts_connections_but_is_not_ray(
     TCP probe): refused once the deadline passes, here shortened from 30 s to 3 s."""
     import threading
 
-    import app.experiments.grid as grid_module
+    import ppg_viz.experiments.grid as grid_module
 
     monkeypatch.setattr(grid_module, "ADDRESS_TIMEOUT_SECS", 3.0)
     with socket.socket() as listener:
@@ -338,8 +338,8 @@ def test_an_address_that_accepts_connections_but_is_not_ray(
 
 
 def test_a_folder_of_another_grid_spec_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from app.experiments.commands import grid_spec
-    from app.experiments.manifest import Manifest
+    from ppg_viz.experiments.commands import grid_spec
+    from ppg_viz.experiments.manifest import Manifest
 
     out = tmp_path / "g"
     out.mkdir()

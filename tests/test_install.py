@@ -16,6 +16,7 @@ import shutil
 import site
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -56,6 +57,62 @@ def installed(tmp_path_factory) -> tuple[Path, Path]:
     return venv / "bin", work
 
 
+def test_the_wheel_adds_no_module_named_app(installed: tuple[Path, Path]) -> None:
+    _, work = installed
+    (wheel,) = (work.parent / "wheels").glob("ppg_viz-*.whl")
+    with zipfile.ZipFile(wheel) as archive:
+        top_level = {name.split("/")[0] for name in archive.namelist() if not name.startswith("ppg_viz-")}
+    assert top_level == {"ppg_viz", "ppg_core"}, top_level
+
+
+@pytest.mark.slow
+def test_installing_beside_stable_baselines3_changes_neither_it_nor_gymnasium(tmp_path: Path) -> None:
+    """A fresh venv gets stable-baselines3 2.9.2 from the package index, then the ppg-viz wheel
+    with its dependencies: pip changes neither stable-baselines3's version nor gymnasium's.
+    (Minutes: it downloads or unpacks torch, Ray and the simulators; run with -m slow.)"""
+    wheels, source = tmp_path / "wheels", tmp_path / "source"
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(*NOT_SOURCES))
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation", "-w", str(wheels), str(source)],
+        check=True, capture_output=True, timeout=300,
+    )  # fmt: skip
+    (wheel,) = wheels.glob("ppg_viz-*.whl")
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
+    pip = [str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet"]
+    torch_cpu = ["torch==2.13.0", "--extra-index-url", "https://download.pytorch.org/whl/cpu"]
+
+    def versions() -> list[str]:
+        read = "from importlib.metadata import version as v; print(v('stable-baselines3'), v('gymnasium'))"
+        return subprocess.run([str(venv / "bin" / "python"), "-c", read], capture_output=True, text=True).stdout.split()
+
+    subprocess.run([*pip, "stable-baselines3==2.9.2", *torch_cpu], check=True, capture_output=True, timeout=1800)
+    before = versions()
+    subprocess.run([*pip, str(wheel), *torch_cpu], check=True, capture_output=True, timeout=1800)
+    assert versions() == before and before[0] == "2.9.2", (before, versions())
+
+
+def test_the_wheel_asks_nothing_that_stable_baselines3_s_environment_lacks(installed: tuple[Path, Path]) -> None:
+    """The quick form of the test above: every requirement of the wheel that stable-baselines3
+    shares (gymnasium, numpy, torch) accepts the versions installed beside stable-baselines3 2.9.2
+    here, so pip has nothing to change; and stable-baselines3's own requirements hold."""
+    from importlib.metadata import distribution, version
+
+    from packaging.requirements import Requirement
+
+    (wheel,) = (installed[1].parent / "wheels").glob("ppg_viz-*.whl")
+    with zipfile.ZipFile(wheel) as archive:
+        (metadata,) = [name for name in archive.namelist() if name.endswith(".dist-info/METADATA")]
+        lines = archive.read(metadata).decode().splitlines()
+    ours = [Requirement(line.split(":", 1)[1].strip()) for line in lines if line.startswith("Requires-Dist:")]
+    theirs = [Requirement(text) for text in distribution("stable-baselines3").requires or []]
+    shared = {requirement.name for requirement in theirs if requirement.marker is None}
+    assert version("stable-baselines3") == "2.9.2" and {"gymnasium", "numpy", "torch"} <= shared
+    for requirement in [*ours, *theirs]:
+        if requirement.marker is None and requirement.name in shared:
+            assert requirement.specifier.contains(version(requirement.name), prereleases=True), requirement
+
+
 def ppg_viz(installed: tuple[Path, Path], *args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     bin_dir, work = installed
     environment = {key: value for key, value in os.environ.items() if key not in ("PYTHONPATH", "VIRTUAL_ENV")}
@@ -69,7 +126,7 @@ def ppg_viz(installed: tuple[Path, Path], *args: str, timeout: float = 300) -> s
 def test_the_installed_package_is_the_wheel_not_the_checkout(installed: tuple[Path, Path]) -> None:
     bin_dir, work = installed
     where = subprocess.run(
-        [str(bin_dir / "python"), "-c", "import app, ppg_core; print(app.__file__); print(ppg_core.__file__)"],
+        [str(bin_dir / "python"), "-c", "import ppg_viz, ppg_core; print(ppg_viz.__file__); print(ppg_core.__file__)"],
         capture_output=True, text=True, timeout=120, cwd=work,
     )  # fmt: skip
     assert where.returncode == 0, where.stderr

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import viser
 
-from app.viser.lab import NO_EPOCH, WhatIfLab, kept_epochs
-from app.viser.plane_plot import plane_columns
 from ppg_core.config import TrainConfig
 from ppg_core.plane import PointClass
 from ppg_core.trainer import Trainer
+from ppg_viz.viser.lab import NO_EPOCH, WhatIfLab, kept_epochs
+from ppg_viz.viser.plane_plot import plane_columns
 
 from .conftest import Recorder, free_port
 

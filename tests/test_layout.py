@@ -1,5 +1,5 @@
 """The architecture's import rules: ppg_core never imports app, and the viser pages never load
-rerun's recorder (each view draws from app.plane_geometry instead)."""
+rerun's recorder (each view draws from ppg_viz.plane_geometry instead)."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import app.viser
+import ppg_viz.viser
 
 ROOT = Path(__file__).resolve().parent.parent
-RECORDER_MODULES = ("app.rerun.recorder", "app.rerun.plane", "app.rerun.blueprint")
+RECORDER_MODULES = ("ppg_viz.rerun.recorder", "ppg_viz.rerun.plane", "ppg_viz.rerun.blueprint")
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -36,9 +36,9 @@ def test_ppg_core_never_imports_app() -> None:
 
 
 def test_the_viser_pages_load_no_rerun_recorder() -> None:
-    pages = [f"app.viser.{module.name}" for module in pkgutil.iter_modules(app.viser.__path__)]
-    pages.append("app.lessons.page")
-    assert "app.viser.control_room" in pages and "app.viser.open_run" in pages
+    pages = [f"ppg_viz.viser.{module.name}" for module in pkgutil.iter_modules(ppg_viz.viser.__path__)]
+    pages.append("ppg_viz.lessons.page")
+    assert "ppg_viz.viser.control_room" in pages and "ppg_viz.viser.open_run" in pages
     script = (
         "import importlib, json, sys\n"
         f"for name in {pages!r}: importlib.import_module(name)\n"

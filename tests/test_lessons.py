@@ -17,7 +17,11 @@ import numpy as np
 import pytest
 import torch
 
-from app.lessons import (
+from ppg_core.algorithms import NO_CLIP, PPG_CLIP, PPO_CLIP, algorithm
+from ppg_core.config import ConfigError
+from ppg_core.plane import PointClass, plane_counts, ppo_clip_lines
+from ppg_core.settings import Settings
+from ppg_viz.lessons import (
     DEMO_BATCH_PATH,
     LESSON_ITERATIONS,
     LESSONS,
@@ -26,10 +30,6 @@ from app.lessons import (
     lesson_list,
     load_demo_batch,
 )
-from ppg_core.algorithms import NO_CLIP, PPG_CLIP, PPO_CLIP, algorithm
-from ppg_core.config import ConfigError
-from ppg_core.plane import PointClass, plane_counts, ppo_clip_lines
-from ppg_core.settings import Settings
 
 PAPER_BOUNDS = {"upper": 0.2, "lower": -0.2}
 TIGHT = {"upper": 0.05, "lower": -0.05}

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.serving import wait_for_port_free
-from app.viser.open_run import RunBrowser
+from ppg_viz.serving import wait_for_port_free
+from ppg_viz.viser.open_run import RunBrowser
 
 from .conftest import free_port
 
@@ -19,7 +19,7 @@ from .conftest import free_port
 def finished_run(tmp_path_factory) -> Path:
     run_dir = tmp_path_factory.mktemp("open") / "run"
     done = subprocess.run(
-        [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "3",
+        [sys.executable, "-m", "ppg_viz.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "3",
          "--steps-per-epoch", "400", "--num-envs", "2", "--max-iterations", "12", "--no-viewer", "--no-control-room",
          "--no-robot", "--plane-first-epochs", "2", "--out", str(run_dir)],
         capture_output=True, text=True, timeout=300,
@@ -54,5 +54,5 @@ def test_browses_epochs_from_progress_and_the_recording(finished_run: Path) -> N
 
 def test_a_folder_that_is_not_a_run_is_refused(tmp_path: Path) -> None:
     for folder, fragment in ((tmp_path / "nowhere", "no such run folder"), (tmp_path, "not a ppg-viz run folder")):
-        result = subprocess.run([sys.executable, "-m", "app.cli", "open", str(folder)], capture_output=True, text=True)
+        result = subprocess.run([sys.executable, "-m", "ppg_viz.cli", "open", str(folder)], capture_output=True, text=True)
         assert result.returncode == 2 and fragment in result.stderr and result.stderr.count("\n") == 1

@@ -16,12 +16,12 @@ import pytest
 import torch
 from torch import nn
 
-from app.experiments.eval import MODES, evaluate_run
-from app.robot import RobotRenderer
 from ppg_core.config import TrainConfig
 from ppg_core.networks import Actor, GaussianPolicy, PolicySpec, build_policy
 from ppg_core.trainer import Trainer
 from ppg_core.whatif import load_kept_epoch, rerun_epoch
+from ppg_viz.experiments.eval import MODES, evaluate_run
+from ppg_viz.robot import RobotRenderer
 
 from .conftest import Recorder
 

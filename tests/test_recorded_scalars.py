@@ -1,6 +1,6 @@
 """Each scalar path of run.rrd holds the quantity its name says, recomputed without the core.
 
-A short real PPG run records through :class:`app.rerun.recorder.RerunRecorder`. For the last
+A short real PPG run records through :class:`ppg_viz.rerun.recorder.RerunRecorder`. For the last
 snapshot of each epoch, the test rebuilds pi_old (the kept epoch's theta_old) and pi_theta (the
 epoch's final weights) and recomputes, in float64 and with the formulas written out here
 (docs/algorithms.md), d, the KL estimators, the exact KL both ways, the entropy, the quadrant
@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 import torch
 
-from app.rerun.recorder import PlaneBudget, RerunRecorder
-from app.rerun.rrd import read_run
 from ppg_core.config import TrainConfig
 from ppg_core.records import QueuedObserver
 from ppg_core.settings import KeepSchedule
 from ppg_core.trainer import Trainer
+from ppg_viz.rerun.recorder import PlaneBudget, RerunRecorder
+from ppg_viz.rerun.rrd import read_run
 
 from .conftest import Recorder
 

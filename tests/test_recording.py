@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from app.rerun.recorder import SCHEMA_VERSION, PlaneBudget, RerunRecorder
-from app.rerun.rrd import check_rrd, read_run
-from app.robot import RobotRenderer
 from ppg_core.config import TrainConfig
 from ppg_core.plane import classify_points, ppo_clip_lines
 from ppg_core.records import QueuedObserver
 from ppg_core.settings import KeepSchedule
 from ppg_core.trainer import Trainer
+from ppg_viz.rerun.recorder import SCHEMA_VERSION, PlaneBudget, RerunRecorder
+from ppg_viz.rerun.rrd import check_rrd, read_run
+from ppg_viz.robot import RobotRenderer
 
 from .conftest import Recorder, port_flags
 
@@ -109,7 +109,7 @@ def test_snapshots_points_counts_and_classes(short_run) -> None:
 def test_killed_run_leaves_a_file_that_replays_to_its_last_epoch(tmp_path: Path) -> None:
     out = tmp_path / "run"
     process = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--steps-per-epoch", "400",
+        [sys.executable, "-m", "ppg_viz.cli", "train", "--env", "InvertedPendulumBulletEnv-v0", "--steps-per-epoch", "400",
          "--num-envs", "2", "--max-iterations", "5", "--value-iterations", "3", "--epochs", "500", "--no-viewer",
          "--no-robot", "--out", str(out), *port_flags("--control-port")],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,

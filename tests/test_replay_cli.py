@@ -10,15 +10,15 @@ from pathlib import Path
 
 import pytest
 
-from app.rerun.rrd import check_rrd
-from app.rerun.viewer import RerunWebViewer
-from app.serving import loopback_warning, port_is_free
+from ppg_viz.rerun.rrd import check_rrd
+from ppg_viz.rerun.viewer import RerunWebViewer
+from ppg_viz.serving import loopback_warning, port_is_free
 
 from .conftest import free_ports
 
 
 def ppg_viz(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "ppg_viz.cli", *args], capture_output=True, text=True, timeout=120)
 
 
 def one_line_exit_2(result: subprocess.CompletedProcess[str], fragment: str) -> None:

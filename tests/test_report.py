@@ -10,12 +10,12 @@ import pandas as pd
 import pytest
 from rliable.metrics import aggregate_iqm
 
-from app.experiments.commands import ReportCommand, report
-from app.experiments.eval import evaluate_run
-from app.experiments.grid_recording import METRICS
-from app.experiments.manifest import GridSpec, Manifest, shared_train_fields
 from ppg_core.config import TrainConfig
 from ppg_core.trainer import Trainer
+from ppg_viz.experiments.commands import ReportCommand, report
+from ppg_viz.experiments.eval import evaluate_run
+from ppg_viz.experiments.grid_recording import METRICS
+from ppg_viz.experiments.manifest import GridSpec, Manifest, shared_train_fields
 
 ENV = "HopperBulletEnv-v0"
 
@@ -80,7 +80,7 @@ def test_report_on_a_folder_that_is_not_a_grid(tmp_path: Path, capsys: pytest.Ca
 
 
 def test_the_iqm_ci_comes_from_rliable_where_it_imports(grid_dir: Path) -> None:
-    from app.experiments import report as report_module
+    from ppg_viz.experiments import report as report_module
 
     if report_module.get_interval_estimates is None:
         pytest.skip("rliable's get_interval_estimates does not import here (its arch < 8 fails under pandas 3)")
@@ -105,8 +105,8 @@ def test_the_iqm_ci_comes_from_rliable_where_it_imports(grid_dir: Path) -> None:
 
 def test_report_names_the_folder_as_typed_and_no_path_of_this_machine(grid_dir: Path) -> None:
     """A report is read elsewhere: the grid's command as the user typed it, every path relative to it."""
-    from app.experiments.manifest import load_manifest
-    from app.experiments.report import write_report
+    from ppg_viz.experiments.manifest import load_manifest
+    from ppg_viz.experiments.report import write_report
 
     manifest = load_manifest(grid_dir, what="report")
     manifest.commands.append(f"ppg-viz grid --envs {ENV} --algos ppg ppo --seeds 1-2 --out grids/tiny")
@@ -123,7 +123,7 @@ def test_the_ci_warns_about_no_librarys_deprecations() -> None:
     """``ppg-viz report`` prints its report's path, not arch's notice to rliable about random_state."""
     import warnings
 
-    from app.experiments.report import iqm_ci
+    from ppg_viz.experiments.report import iqm_ci
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

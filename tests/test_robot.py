@@ -9,11 +9,11 @@ import pytest
 import torch
 from PIL import Image
 
-from app.robot import RobotRenderer
 from ppg_core.config import TrainConfig
 from ppg_core.envs import make_env
 from ppg_core.sim import probe_for
 from ppg_core.trainer import Trainer
+from ppg_viz.robot import RobotRenderer
 
 from .conftest import Recorder
 

@@ -6,16 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.palette import CLASS_COLOURS
-from app.rerun.recorder import PlaneBudget, RerunRecorder
-from app.rerun.rrd import read_run
-from app.viser.control_room import ControlRoom
-from app.viser.plane_plot import css
 from ppg_core.config import TrainConfig
 from ppg_core.control import Control
 from ppg_core.plane import PointClass
 from ppg_core.settings import KeepSchedule
 from ppg_core.trainer import Trainer
+from ppg_viz.palette import CLASS_COLOURS
+from ppg_viz.rerun.recorder import PlaneBudget, RerunRecorder
+from ppg_viz.rerun.rrd import read_run
+from ppg_viz.viser.control_room import ControlRoom
+from ppg_viz.viser.plane_plot import css
 
 from .conftest import Recorder, free_port
 

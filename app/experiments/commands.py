@@ -16,8 +16,10 @@ from types import FrameType
 
 import tyro
 
-from app.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED_RUNS, EXIT_INTERRUPTED
-from app.experiments.manifest import (
+from ppg_core.config import ConfigError, TrainConfig, usable_cores
+
+from ..exit_codes import EXIT_BAD_INPUT, EXIT_FAILED_RUNS, EXIT_INTERRUPTED
+from .manifest import (
     GridInputError,
     GridSpec,
     Manifest,
@@ -26,7 +28,6 @@ from app.experiments.manifest import (
     parse_seeds,
     shared_train_fields,
 )
-from ppg_core.config import ConfigError, TrainConfig, usable_cores
 
 BULLET_ENVS = ("AntBulletEnv-v0", "HalfCheetahBulletEnv-v0", "HopperBulletEnv-v0", "Walker2DBulletEnv-v0")
 
@@ -128,10 +129,10 @@ def _raise_keyboard_interrupt(signum: int, frame: FrameType | None) -> None:
 
 
 def grid(command: GridCommand) -> int:
-    """``ppg-viz grid``: see :class:`GridCommand` and :mod:`app.experiments.grid`."""
+    """``ppg-viz grid``: see :class:`GridCommand` and :mod:`ppg_viz.experiments.grid`."""
     import ray
 
-    from app.experiments.grid import ProgressPrinter, check_address, check_shared_storage, connect_ray, run_grid
+    from .grid import ProgressPrinter, check_address, check_shared_storage, connect_ray, run_grid
 
     try:
         spec = grid_spec(command)
@@ -227,8 +228,8 @@ def evaluate(command: EvalCommand) -> int:
     """``ppg-viz eval``: writes eval.csv and eval.json (and eval.rrd) beside each run."""
     import ray
 
-    from app.experiments.eval import evaluate_many, load_policy
-    from app.experiments.grid import check_address, connect_ray
+    from .eval import evaluate_many, load_policy
+    from .grid import check_address, connect_ray
 
     try:
         if not command.run_dirs:
@@ -275,7 +276,7 @@ class ReportCommand:
 
 def report(command: ReportCommand) -> int:
     """``ppg-viz report``: a grid still running or partly failed reports what is there and names what is missing."""
-    from app.experiments.report import write_report
+    from .report import write_report
 
     try:
         manifest = load_manifest(command.grid_dir, what="report")

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import torch
 
-from app.experiments.manifest import GridInputError
+from .manifest import GridInputError
 
 if TYPE_CHECKING:
     from ppg_core.networks import GaussianPolicy
@@ -154,8 +154,9 @@ def record_episodes(run_dir: Path, config: Any, policy: GaussianPolicy, *, seed:
     import rerun as rr
     import rerun.blueprint as rrb
 
-    from app.robot import encode_png
     from ppg_core.envs import quiet_native_output, register_envs
+
+    from ..robot import encode_png
 
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless OpenGL for MuJoCo (osmesa fails on these machines)
     register_envs()

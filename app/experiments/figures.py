@@ -18,9 +18,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from app.experiments.grid_recording import ALGO_COLOURS
-from app.experiments.manifest import RunKey
 from ppg_core.config import TrainConfig
+
+from .grid_recording import ALGO_COLOURS
+from .manifest import RunKey
 
 DEFAULT_TARGET_KL = TrainConfig.target_kl
 """The early stop's threshold the runaway runs switch off, drawn for reference in Fig. 3."""

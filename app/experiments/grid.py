@@ -2,7 +2,7 @@
 
 Ray schedules the tasks (locally after ``ray.init()``, or on a cluster); this module only
 submits them, watches their run folders for the progress line, and keeps the manifest
-(:mod:`app.experiments.manifest`):
+(:mod:`ppg_viz.experiments.manifest`):
 
 - A finished run is never run again. Every other run is submitted; inside its task, a run
   folder with ``checkpoints/last.pt`` resumes from it (the Trainer's resume), and a folder
@@ -34,7 +34,7 @@ from typing import Any
 
 import ray
 
-from app.experiments.manifest import GridInputError, Manifest, RunKey
+from .manifest import GridInputError, Manifest, RunKey
 
 PROGRESS_SECS = 2.0
 """How often the progress line is redrawn (and the run folders read)."""
@@ -53,10 +53,11 @@ class RunFailed(RuntimeError):
 
 def train_run(config_data: dict[str, Any], token: str) -> dict[str, Any]:
     """One headless training run in its folder (the Ray task's body); returns ``{"epochs_done": n}``."""
-    from app.rerun.recorder import RerunRecorder
     from ppg_core.config import TrainConfig
     from ppg_core.records import QueuedObserver
     from ppg_core.trainer import Trainer
+
+    from ..rerun.recorder import RerunRecorder
 
     config = TrainConfig.from_dict(config_data)
     assert config.out is not None

@@ -14,7 +14,7 @@ import pandas as pd
 import rerun as rr
 import rerun.blueprint as rrb
 
-from app.experiments.manifest import RunKey
+from .manifest import RunKey
 
 METRICS: dict[str, str] = {"return": "AverageEpRet", "entropy": "Entropy", "kl": "KL"}
 """Entity name -> progress.csv column: the average training return, the policy's entropy, k1 KL."""

@@ -29,10 +29,10 @@ try:
 except TypeError:  # rliable 1.2 needs arch < 8, and arch 7.2 fails to import under pandas 3 (deprecate_kwarg)
     get_interval_estimates = None
 
-from app.experiments.figures import RUNAWAY_ALGOS, make_figures
-from app.experiments.grid_recording import write_grid_recording
-from app.experiments.manifest import Manifest, RunKey
-from app.experiments.paper_table import paper_cell
+from .figures import RUNAWAY_ALGOS, make_figures
+from .grid_recording import write_grid_recording
+from .manifest import Manifest, RunKey
+from .paper_table import paper_cell
 
 BOOTSTRAP_REPS = 2000
 TABLE_COLUMNS = (

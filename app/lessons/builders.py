@@ -13,10 +13,11 @@ from __future__ import annotations
 from importlib import resources
 from typing import Final
 
-from app.lessons.engine import DemoBatch, IterationRun
-from app.lessons.views import Lesson, PlaneView, ViewBuilder, clipped_masks, first_above, make_view, pick_iteration
 from ppg_core.algorithms import NO_CLIP, PPG_CLIP, PPO_CLIP
 from ppg_core.plane import ppo_clip_lines
+
+from .engine import DemoBatch, IterationRun
+from .views import Lesson, PlaneView, ViewBuilder, clipped_masks, first_above, make_view, pick_iteration
 
 
 def _ppg_run(demo: DemoBatch, upper: float, lower: float) -> IterationRun:
@@ -213,7 +214,7 @@ BUILDERS: Final[dict[str, ViewBuilder]] = {
 def read_text(key: str) -> tuple[str, str]:
     """``(title, text)`` of a lesson from ``texts/<key>.md``: the ``# title`` line, then the
     paragraphs, each one's lines joined by spaces (the files are wrapped for reading)."""
-    source = (resources.files("app.lessons") / "texts" / f"{key}.md").read_text(encoding="utf-8")
+    source = (resources.files("ppg_viz.lessons") / "texts" / f"{key}.md").read_text(encoding="utf-8")
     heading, _, body = source.partition("\n")
     if not heading.startswith("# "):
         raise ValueError(f"texts/{key}.md must start with a '# title' line")

@@ -1,11 +1,11 @@
 """The lessons' engine: the bundled Ant batch and its cached re-runs.
 
 The points the lessons show are a real roll-out: one kept epoch of an AntBulletEnv-v0 PPG run
-(``assets/demo_batch_ant.pt``, made by :mod:`app.lessons.make_demo_batch`), whose policy
+(``assets/demo_batch_ant.pt``, made by :mod:`ppg_viz.lessons.make_demo_batch`), whose policy
 iterations are re-run from theta_old under the learner's bounds by
 :func:`ppg_core.whatif.rerun_epoch`. Re-runs are cached per (objective, bounds, target KL,
 iterations), so scrubbing through the iterations is instant. Nothing here draws (no viser, no
-rerun); :mod:`app.lessons.views` turns a re-run into what the page draws.
+rerun); :mod:`ppg_viz.lessons.views` turns a re-run into what the page draws.
 
 The paper is Byun, Kim and Wang, "Proximal Policy Gradient: PPO with Policy Gradient",
 AAAI 2021; docs/algorithms.md has its equations as this project uses them.
@@ -41,7 +41,7 @@ def _bundled(name: str) -> Path:
 
 
 DEMO_BATCH_PATH: Final[Path] = _bundled("demo_batch_ant.pt")
-"""The bundled batch (see :mod:`app.lessons.make_demo_batch`)."""
+"""The bundled batch (see :mod:`ppg_viz.lessons.make_demo_batch`)."""
 
 LESSON_ITERATIONS: Final[int] = 80
 """n of Algorithm 1 for PPG and PPO: every lesson that iterates runs the paper's 80 steps."""

@@ -1,11 +1,11 @@
 """Make the bundled demo batch: one kept epoch of a real AntBulletEnv-v0 PPG run.
 
-    python -m app.lessons.make_demo_batch [--out assets/demo_batch_ant.pt] [--epoch 2]
+    python -m ppg_viz.lessons.make_demo_batch [--out assets/demo_batch_ant.pt] [--epoch 2]
 
 Trains PPG with the paper's settings (seed 10000) for ``epoch + 1`` epochs in a temporary
 run folder, with no viewer, and copies that epoch's kept batch (``batches/epoch_XXXXX.pt``:
 the roll-out, theta_old and the policy optimizer's state before the first step) to ``--out``.
-The teaching lessons (:mod:`app.lessons.engine`) re-run its policy iterations under the learner's
+The teaching lessons (:mod:`ppg_viz.lessons.engine`) re-run its policy iterations under the learner's
 bounds. A later epoch than 0 is the default so that the value function has had a few fits
 and the advantage cloud looks like training's, not like a random policy's.
 """

@@ -1,6 +1,6 @@
 """``ppg-viz demo``: the guided lessons of the clipping quadrants, on a real Ant batch, in viser.
 
-No training: the page loads the bundled kept epoch (:func:`app.lessons.engine.load_demo_batch`),
+No training: the page loads the bundled kept epoch (:func:`ppg_viz.lessons.engine.load_demo_batch`),
 and each lesson is a short text beside the live plane, with previous and next. The learner
 drags u_b and l_b (and, where a lesson iterates, the iteration) and the plane, its counts
 and curves follow. A drag starts a re-run of 80 policy iterations (about half a second);
@@ -14,16 +14,17 @@ import threading
 import numpy as np
 import viser.uplot as uplot
 
-from app.lessons.builders import LESSONS, lesson_by_key
-from app.lessons.engine import DemoBatch
-from app.lessons.views import Lesson, PlaneView
-from app.palette import KL_COLOURS, OBJECTIVE_COLOURS
-from app.plane_geometry import PlaneLines
-from app.viser.pages import ViserPage, stop_server
-from app.viser.plane_plot import add_plane, css, curve_columns, show_plane
-from app.viser.plane_scene import PlaneScene
 from ppg_core.algorithms import PPG_CLIP
 from ppg_core.settings import SettingsError
+
+from ..palette import KL_COLOURS, OBJECTIVE_COLOURS
+from ..plane_geometry import PlaneLines
+from ..viser.pages import ViserPage, stop_server
+from ..viser.plane_plot import add_plane, css, curve_columns, show_plane
+from ..viser.plane_scene import PlaneScene
+from .builders import LESSONS, lesson_by_key
+from .engine import DemoBatch
+from .views import Lesson, PlaneView
 
 DEFAULT_PORT = 8090
 

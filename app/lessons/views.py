@@ -3,7 +3,7 @@
 A lesson is a short text (a markdown file in ``app/lessons/texts/``) and a function from the
 learner's bounds (u_b, l_b, dragged on the page) and an iteration to a :class:`PlaneView`: the
 points, their classes, the lines to draw, per-iteration curves and a one-line caption. The
-builders are in :mod:`app.lessons.builders`; the page in :mod:`app.lessons.page`.
+builders are in :mod:`ppg_viz.lessons.builders`; the page in :mod:`ppg_viz.lessons.page`.
 """
 
 from __future__ import annotations
@@ -13,10 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from app.lessons.engine import DemoBatch
 from ppg_core.algorithms import NO_CLIP, ClipRule
 from ppg_core.plane import PlaneCounts, classify_points
 from ppg_core.settings import Settings
+
+from .engine import DemoBatch
 
 
 @dataclass(frozen=True)

@@ -8,16 +8,19 @@ from __future__ import annotations
 
 import rerun.blueprint as rrb
 
-from app.plane_geometry import X_EXTENT, Y_EXTENT, Y_MAGNIFICATION
+from ..plane_geometry import X_EXTENT, Y_EXTENT, Y_MAGNIFICATION
 
 
-def blueprint(*, timeline: str = "update", active_plane_tab: int = 0) -> rrb.Blueprint:
+def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, library_run: bool = False) -> rrb.Blueprint:
     """The layout: the plane big on the left, curves and the robot on the right.
 
     The plane has two tabs. "snapshot" shows the snapshot at the time cursor: play the
     ``update`` timeline to animate the run. "whole epoch" shows, on the ``epoch`` timeline,
     every iteration of the epoch at the cursor at once (a range query over that epoch),
     so selecting an epoch shows how its cloud spread iteration by iteration.
+
+    A library's run (``library_run``, :mod:`ppg_viz.api`) names its counts for what they are
+    beside SB3's clip fraction and adds the first-step health check.
     """
     # The views' origin is "/" so that the flip-and-magnify transform logged at "plane" is
     # applied (rerun draws a view in its origin's own frame, ignoring a transform there).
@@ -48,12 +51,24 @@ def blueprint(*, timeline: str = "update", active_plane_tab: int = 0) -> rrb.Blu
         rrb.TimeSeriesView(origin="objective", name="objective: L_pos (green), L_neg (blue), L (red)"),
         rrb.TimeSeriesView(origin="kl", name="KL estimators and the early-stop target"),
         rrb.TimeSeriesView(origin="entropy", name="entropy per action dimension"),
-        rrb.TimeSeriesView(origin="counts", name="quadrant and clip counts"),
+        rrb.TimeSeriesView(
+            origin="counts",
+            name=(
+                "counts: quadrants, PPO's clips, outside_band = |r - 1| > eps (SB3's clip_fraction x N)"
+                if library_run
+                else "quadrant and clip counts"
+            ),
+        ),
     )
     right = rrb.Vertical(
         rrb.Spatial2DView(origin="robot", name="robot"),
         rrb.TimeSeriesView(origin="epoch/return", name="episode return per epoch"),
         rrb.Tabs(
+            *(
+                [rrb.TimeSeriesView(origin="health", name="health: largest |d| at each roll-out's first step")]
+                if library_run
+                else []
+            ),
             rrb.TextLogView(origin="run/events", name="events"),
             rrb.TextDocumentView(origin="run/config", name="config"),
             rrb.TimeSeriesView(

@@ -1,11 +1,11 @@
 """The live view's stream to rerun's server, and what ppg-viz does when that stream breaks.
 
 ``run.rrd`` is written by the trainer's own recording stream; the live view is a second
-stream, to a ``rerun --serve-web`` child process (:mod:`app.rerun.viewer`). That stream
+stream, to a ``rerun --serve-web`` child process (:mod:`ppg_viz.rerun.viewer`). That stream
 breaks when the server dies, and also when the trainer stalls for about 30 s (a laptop
 suspended mid-run, a SIGSTOP; 22 s did not): the server then drops the quiet connection, and
 rerun's gRPC client, once severed, never re-connects by itself. So the recorder
-(:mod:`app.rerun.recorder`) checks the stream at every epoch's flush and, when it broke, asks
+(:mod:`ppg_viz.rerun.recorder`) checks the stream at every epoch's flush and, when it broke, asks
 :meth:`LiveView.recover` where to stream now: to the same server if it still runs, else to a
 new one started on the same ports with the run's files so far, so the page shows the whole
 run again; a server that runs but takes no data is restarted the same way. Each recovery
@@ -22,10 +22,10 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from app.rerun.viewer import RerunWebViewer
-from app.serving import ServeError
 from ppg_core.records import EventKind
-from ppg_core.vector_env import exit_description
+
+from ..serving import ServeError
+from .viewer import RerunWebViewer
 
 LIVE_FLUSH_SECS = 10.0
 """How long an epoch's flush waits for the live stream: longer means the server took no data
@@ -68,7 +68,7 @@ def run_files(rrd_path: Path) -> list[Path]:
 class LiveView:
     """The running rerun server of a training run, and its recovery when the stream breaks.
 
-    A :class:`app.serving.Server`: ``stop()`` stops whichever server runs now.
+    A :class:`ppg_viz.serving.Server`: ``stop()`` stops whichever server runs now.
     """
 
     def __init__(self, viewer: RerunWebViewer, rrd_path: Path, say: Say | None = None) -> None:
@@ -107,6 +107,8 @@ class LiveView:
             if ended is not None and pid == self._hung_pid:
                 return self._restart(f"the rerun server (pid {pid}) took no data for {LIVE_HANG_SECS:.0f} s")
             if ended is not None:
+                from ppg_core.vector_env import exit_description  # here: the vector env loads gymnasium
+
                 return self._restart(f"the rerun server (pid {pid}) {exit_description(ended)}")
             if "timed out" in reason:  # it runs but took no data: hung, or too slow to be live
                 return self._restart(f"the rerun server (pid {pid}) took no data for {LIVE_FLUSH_SECS:.0f} s")

@@ -3,15 +3,17 @@ and a rule's clip lines with their shaded regions (docs/recording.md, entities u
 
 Stored values are the raw ones (x = A-hat, y = d); the display flips and magnifies y with an
 entity transform on ``plane``, so +d is drawn upward and the +/-0.2 band is readable. The
-shapes come from :mod:`app.plane_geometry`, as the viser views' do.
+shapes come from :mod:`ppg_viz.plane_geometry`, as the viser views' do.
 """
 
 from __future__ import annotations
 
 import rerun as rr
 
-from app.palette import AXIS_LINE, CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
-from app.plane_geometry import (
+from ppg_core.plane import PointClass
+
+from ..palette import AXIS_LINE, CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
+from ..plane_geometry import (
     X_EXTENT,
     X_TICKS,
     Y_EXTENT,
@@ -26,7 +28,6 @@ from app.plane_geometry import (
     x_tick_label,
     y_tick_label,
 )
-from ppg_core.plane import PointClass
 
 TICK_HEIGHT = 0.012
 """Half-length of an A tick, in d units."""

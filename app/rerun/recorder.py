@@ -6,12 +6,12 @@ columns (a few calls per batch instead of a few per scalar), and flushes the fil
 epoch, so a run killed with SIGKILL leaves a file that replays up to its last epoch.
 
 The file and the live view are two recording streams with the same recording id: the live
-one (a gRPC stream to rerun's server) can break, and is then re-created (:mod:`app.rerun.live`
+one (a gRPC stream to rerun's server) can break, and is then re-created (:mod:`ppg_viz.rerun.live`
 says when and where) with the run's fixed parts sent again, while the file's stream never
 depends on it.
 
-The plane's fixed parts (axes, clip lines, shading) are drawn by :mod:`app.rerun.plane`,
-the layout by :mod:`app.rerun.blueprint`; this module sends the data.
+The plane's fixed parts (axes, clip lines, shading) are drawn by :mod:`ppg_viz.rerun.plane`,
+the layout by :mod:`ppg_viz.rerun.blueprint`; this module sends the data.
 """
 
 from __future__ import annotations
@@ -29,19 +29,20 @@ from typing import Concatenate, ParamSpec, Protocol
 import numpy as np
 import rerun as rr
 
-from app.palette import KL_COLOURS, OBJECTIVE_COLOURS
-from app.plane_geometry import PlaneLines
-from app.rerun.blueprint import blueprint
-from app.rerun.compact import CompactionError, compact_recording
-from app.rerun.live import LIVE_FLUSH_SECS, LIVE_HANG_SECS
-from app.rerun.plane import log_clip, log_plane_frame
 from ppg_core.algorithms import PPG_CLIP, ClipRule, algorithm
 from ppg_core.plane import classify_points
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo, Settings
 from ppg_core.settings import KeepSchedule
 
+from ..palette import KL_COLOURS, OBJECTIVE_COLOURS
+from ..plane_geometry import PlaneLines
+from .blueprint import blueprint
+from .compact import CompactionError, compact_recording
+from .live import LIVE_FLUSH_SECS, LIVE_HANG_SECS
+from .plane import log_clip, log_plane_frame
+
 P = ParamSpec("P")
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 APPLICATION_ID = "ppg_viz"
 
 def snapshot_scalars(record: IterationRecord, rule: ClipRule) -> dict[str, float]:
@@ -76,7 +77,7 @@ def snapshot_scalars(record: IterationRecord, rule: ClipRule) -> dict[str, float
 
 
 class LiveLink(Protocol):
-    """Where the live stream goes, and what to do when it breaks (:class:`app.rerun.live.LiveView`)."""
+    """Where the live stream goes, and what to do when it breaks (:class:`ppg_viz.rerun.live.LiveView`)."""
 
     @property
     def grpc_url(self) -> str: ...
@@ -125,11 +126,16 @@ def config_markdown(info: RunInfo) -> str:
 
 
 def time_columns(records: list[IterationRecord]) -> list[rr.TimeColumn]:
-    """The four snapshot timelines of a batch of records, for ``send_columns``."""
-    return [
+    """The snapshot timelines of a batch of records, for ``send_columns``: the four of every
+    run, and ``pass`` and ``minibatch`` for a library's minibatch loop (schema 3)."""
+    columns = [
         rr.TimeColumn(name, sequence=[getattr(record, name) for record in records])
         for name in ("update", "epoch", "iteration", "env_steps")
     ]
+    if records[0].pass_index is not None:
+        columns.append(rr.TimeColumn("pass", sequence=[record.pass_index or 0 for record in records]))
+        columns.append(rr.TimeColumn("minibatch", sequence=[record.minibatch or 0 for record in records]))
+    return columns
 
 
 class RerunRecorder(BaseObserver):
@@ -144,6 +150,8 @@ class RerunRecorder(BaseObserver):
         budget: PlaneBudget | None = None,
         points_batch_secs: float = 0.5,
         scalars_batch_secs: float = 5.0,
+        extra_scalars: Callable[[IterationRecord], dict[str, float]] | None = None,
+        library_run: bool = False,
     ) -> None:
         self.rrd_path = rrd_path
         self.live = live
@@ -156,6 +164,10 @@ class RerunRecorder(BaseObserver):
         # (docs/benchmarks.md, "Recording size"). Points go out more often, for the live view.
         self.points_batch_secs = points_batch_secs
         self.scalars_batch_secs = scalars_batch_secs
+        self.extra_scalars = extra_scalars
+        self.library_run = library_run
+        """The run is a library's (SB3, CleanRL): its layout adds the health check."""
+        """A library's run adds scalars to each snapshot (:mod:`ppg_viz.api`): ``record -> {path: value}``."""
         self.recording: rr.RecordingStream | None = None
         """The file's stream."""
         self.live_recording: rr.RecordingStream | None = None
@@ -177,8 +189,8 @@ class RerunRecorder(BaseObserver):
         self._busy_since: float | None = None
         """When the observer call in progress began (None between calls)."""
         self._ended = threading.Event()
-        self._episode_columns_epoch: dict[int, int] = {}
-        """The last epoch whose per-point facts each stream (by id) was sent."""
+        self._episode_columns_epoch: dict[int, tuple[int, int]] = {}
+        """The batch (epoch, id) whose per-point facts each stream (by id) was sent last."""
 
     # ---- set-up ----------------------------------------------------------------------------
 
@@ -199,7 +211,7 @@ class RerunRecorder(BaseObserver):
             threading.Thread(target=self._watch_live, name="live-stream-watchdog", daemon=True).start()
 
     def _watch_live(self) -> None:
-        """Free a call held by the live stream (:data:`app.rerun.live.LIVE_HANG_SECS`), once per call.
+        """Free a call held by the live stream (:data:`ppg_viz.rerun.live.LIVE_HANG_SECS`), once per call.
         The seconds are this thread's own ticks, not the clock's: a trainer stopped for a while
         (SIGSTOP, a suspended laptop) counts none, and its call in progress is not stuck."""
         watched_call, ticks, freed = None, 0, None
@@ -218,7 +230,7 @@ class RerunRecorder(BaseObserver):
         info = self._info
         assert info is not None
         recording = rr.RecordingStream(APPLICATION_ID, recording_id=Path(info.run_dir).name)
-        recording.set_sinks(sink, default_blueprint=blueprint())
+        recording.set_sinks(sink, default_blueprint=blueprint(library_run=self.library_run))
         recording.send_recording_name(f"{info.algo} {info.env_id} seed {info.config.get('seed')}")
         recording.log(
             "run/config", rr.TextDocument(config_markdown(info), media_type=rr.MediaType.MARKDOWN), static=True
@@ -302,7 +314,10 @@ class RerunRecorder(BaseObserver):
         times = time_columns(records)
         columns: dict[str, list[float]] = {}
         for record in records:
-            for path, value in snapshot_scalars(record, self._rule).items():
+            values = snapshot_scalars(record, self._rule)
+            if self.extra_scalars is not None:
+                values |= self.extra_scalars(record)
+            for path, value in values.items():
                 columns.setdefault(path, []).append(float(value))
         for stream in self._streams():
             for path, column in columns.items():
@@ -315,6 +330,15 @@ class RerunRecorder(BaseObserver):
         return np.linspace(0, count - 1, limit).round().astype(np.int64)
 
     def _log_points(self, recording: rr.RecordingStream, records: list[IterationRecord]) -> None:
+        # ppg-viz's own epochs share one batch; a library's minibatch loop has one per pass.
+        first, start = records[0], 0
+        for end in range(1, len(records) + 1):
+            if end == len(records) or records[end].batch is not first.batch:
+                self._log_points_of_batch(recording, records[start:end])
+                if end < len(records):
+                    first, start = records[end], end
+
+    def _log_points_of_batch(self, recording: rr.RecordingStream, records: list[IterationRecord]) -> None:
         batch = records[0].batch
         chosen = self._subsample(batch.advantages.shape[0])
         pick = (lambda array: array) if chosen is None else (lambda array: array[chosen])
@@ -339,9 +363,9 @@ class RerunRecorder(BaseObserver):
             ratio=np.concatenate(ratios).astype(np.float32),
         ).partition(lengths)
         recording.send_columns("plane/points", indexes=times, columns=[*points, *radii, *facts])
-        if self._episode_columns_epoch.get(id(recording)) != batch.epoch:
-            # Per-point facts of the roll-out, once per kept epoch and stream (the same for all its snapshots).
-            self._episode_columns_epoch[id(recording)] = batch.epoch
+        if self._episode_columns_epoch.get(id(recording)) != (batch.epoch, id(batch)):
+            # Per-point facts of the roll-out, once per kept batch and stream (the same for all its snapshots).
+            self._episode_columns_epoch[id(recording)] = (batch.epoch, id(batch))
             first = records[0]
             self._set_time(
                 recording, update=first.update, epoch=first.epoch, iteration=first.iteration, env_steps=first.env_steps
@@ -375,6 +399,7 @@ class RerunRecorder(BaseObserver):
         if returns.size:
             values |= {"return/mean": returns.mean(), "return/min": returns.min(), "return/max": returns.max()}
             values["length"] = record.episode_lengths.mean()
+        values = {name: value for name, value in values.items() if math.isfinite(value)}  # a library's run has no value fit
         for stream in self._streams():
             self._set_time(
                 stream, update=self._last_update, epoch=record.epoch, iteration=0, env_steps=record.env_steps

@@ -105,7 +105,7 @@ class RunLog:
         return self.scalars[self.scalars["path"] == path].sort_values(["update", "epoch"]).reset_index(drop=True)
 
 
-TIMELINES = ("update", "epoch", "iteration", "env_steps")
+TIMELINES = ("update", "epoch", "iteration", "env_steps", "pass", "minibatch")
 
 
 def read_run(path: Path) -> RunLog:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
-from app.serving import ServeError, next_free_port, open_in_browser, port_is_free
+from ..serving import ServeError, next_free_port, open_in_browser, port_is_free
 
 DEFAULT_GRPC_PORT = 9876
 DEFAULT_WEB_PORT = 9090

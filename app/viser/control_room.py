@@ -17,16 +17,17 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from app.plane_geometry import PlaneLines
-from app.viser.forms import SettingsForm
-from app.viser.lab import WhatIfLab
-from app.viser.pages import ViserPage, stop_server
-from app.viser.plane_plot import add_plane, show_plane
-from app.viser.robot_scene import RobotScene
 from ppg_core.algorithms import PPG_CLIP, algorithm
 from ppg_core.control import Control
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo
 from ppg_core.settings import SETTING_RANGES, Settings, SettingsError
+
+from ..plane_geometry import PlaneLines
+from .forms import SettingsForm
+from .lab import WhatIfLab
+from .pages import ViserPage, stop_server
+from .plane_plot import add_plane, show_plane
+from .robot_scene import RobotScene
 
 DEFAULT_PORT = 8080
 

@@ -18,16 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from app.palette import KL_COLOURS, OBJECTIVE_COLOURS
-from app.plane_geometry import PlaneLines
-from app.viser.forms import SettingsForm
-from app.viser.plane_plot import add_curves, add_plane, css, curve_columns, show_plane
 from ppg_core.algorithms import NAMES, PPG_CLIP, AlgorithmName, algorithm
 from ppg_core.config import ConfigError
 from ppg_core.policy_update import Snapshot
 from ppg_core.records import Settings
 from ppg_core.settings import SettingsError
 from ppg_core.whatif import KeptEpoch, load_kept_epoch, rerun_epoch
+
+from ..palette import KL_COLOURS, OBJECTIVE_COLOURS
+from ..plane_geometry import PlaneLines
+from .forms import SettingsForm
+from .plane_plot import add_curves, add_plane, css, curve_columns, show_plane
 
 NO_EPOCH = "(no kept epoch yet)"
 

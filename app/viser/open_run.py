@@ -15,15 +15,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from app.palette import KL_COLOURS, OBJECTIVE_COLOURS
-from app.plane_geometry import PlaneLines
-from app.rerun.rrd import RrdError, read_run
-from app.viser.lab import WhatIfLab
-from app.viser.pages import ViserPage, stop_server
-from app.viser.plane_plot import add_curves, add_plane, css, show_plane
-from app.viser.plane_scene import PlaneScene
 from ppg_core.algorithms import algorithm
 from ppg_core.config import ConfigError
+
+from ..palette import KL_COLOURS, OBJECTIVE_COLOURS
+from ..plane_geometry import PlaneLines
+from ..rerun.rrd import RrdError, read_run
+from .lab import WhatIfLab
+from .pages import ViserPage, stop_server
+from .plane_plot import add_curves, add_plane, css, show_plane
+from .plane_scene import PlaneScene
 
 DEFAULT_PORT = 8080
 

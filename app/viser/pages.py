@@ -7,7 +7,7 @@ import io
 
 import viser
 
-from app.serving import next_free_port
+from ..serving import next_free_port
 
 
 def start_server(host: str, port: int, label: str) -> tuple[viser.ViserServer, int]:

@@ -2,7 +2,7 @@
 
 One look everywhere: the classes in the palette's colours and rerun's class names, the run's
 clip lines with their clip regions shaded, and optionally the other rule's lines drawn
-faintly (which lines: :class:`app.plane_geometry.PlaneLines`, as in rerun's view). uPlot wants one x column in ascending order and one y column per series, so each
+faintly (which lines: :class:`ppg_viz.plane_geometry.PlaneLines`, as in rerun's view). uPlot wants one x column in ascending order and one y column per series, so each
 class is its own series with NaN where a point belongs to another class.
 """
 
@@ -13,10 +13,11 @@ import math
 import numpy as np
 import viser.uplot as uplot
 
-from app.palette import CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
-from app.plane_geometry import PlaneLines
 from ppg_core.algorithms import PPG_CLIP, PPO_CLIP
 from ppg_core.plane import PointClass, classify_points
+
+from ..palette import CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
+from ..plane_geometry import PlaneLines
 
 _REGION_EDGE = 1e3
 """Where the shaded clip regions end: far beyond any d, so they fill to the plot's edge."""

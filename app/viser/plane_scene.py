@@ -3,17 +3,18 @@
 The side panel's uPlot chart is exact but small; the canvas has the room. Points sit at
 (A-hat, d x Y_MAGNIFICATION, 0), as in rerun's view (+d upward, the +/-0.2 band readable), in
 the same class colours, with the clip lines, their shaded regions, the faint other rule,
-axes and tick labels, all from :mod:`app.plane_geometry` (imported as ``geometry``).
+axes and tick labels, all from :mod:`ppg_viz.plane_geometry` (imported as ``geometry``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from app import plane_geometry as geometry
-from app.palette import AXIS_LINE, CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
-from app.plane_geometry import PlaneLines
 from ppg_core.plane import classify_points
+
+from .. import plane_geometry as geometry
+from ..palette import AXIS_LINE, CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
+from ..plane_geometry import PlaneLines
 
 
 def _rgb(rgba: tuple[int, int, int, int]) -> tuple[int, int, int]:

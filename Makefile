@@ -1,4 +1,5 @@
-# `make train` sets up and trains PPG on AntBulletEnv-v0; `make test` sets up and runs ruff, mypy and the tests;
+# `make train` sets up and trains PPG on AntBulletEnv-v0; `make test` sets up and runs ruff, mypy and the tests
+# (two at a time: pytest-xdist; `make test-all` adds the slow ones);
 # `make bench` runs the benchmarks of docs/benchmarks.md.
 PYTHON ?= python3
 VENV := .venv
@@ -7,7 +8,7 @@ BIN := $(VENV)/bin
 # an unpinned torch pulls a multi-GB CUDA build.
 TORCH := torch==2.13.0
 
-.PHONY: train test setup bench chromium
+.PHONY: train test test-all setup bench chromium
 
 $(BIN)/ppg-viz: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,7 +29,10 @@ chromium:
 test: setup chromium
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/pytest
+	$(BIN)/pytest -n 2
+
+test-all: setup chromium
+	$(BIN)/pytest -n 2 -m ''
 
 # `make bench` runs the command of every table in docs/benchmarks.md, in its order. Lab latency,
 # replay and recording size read RUN, a 1M-step HopperBulletEnv-v0 run trained once (its run.rrd

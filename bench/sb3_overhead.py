@@ -57,7 +57,10 @@ def main(args: Args) -> None:
     secs: dict[str | None, list[float]] = {arm: [] for arm in arms}
     folder = Path(tempfile.mkdtemp(prefix="ppg-viz-sb3-bench-"))
     try:
-        time_learn(args, None, folder)  # warm-up: imports, the simulator's first load
+        # Warm-up, once per arm: imports (rerun's first load) and the simulator's first start
+        # are paid once per process, not per run; they are printed, not counted.
+        warm = {arm: time_learn(args, arm, folder) for arm in arms}
+        print("warm-up (one-time imports included): " + ", ".join(f"{arm or 'none'} {secs:.2f} s" for arm, secs in warm.items()))
         for round_number in range(args.rounds):
             for arm in arms if round_number % 2 == 0 else arms[::-1]:
                 secs[arm].append(time_learn(args, arm, folder))

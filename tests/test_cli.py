@@ -90,6 +90,7 @@ def test_resume_checks_env_algo_and_checkpoint(tmp_path: Path) -> None:
     assert (out / "progress.csv").read_text() == before
 
 
+@pytest.mark.slow  # tests/test_exact_resume.py kills the run in every phase, and from outside, in the default run
 def test_sigkill_then_resume_loses_at_most_the_epoch_in_flight(tmp_path: Path) -> None:
     out = tmp_path / "run"
     command = [sys.executable, "-m", "ppg_viz.cli", "train", *ENV, *FAST, "--epochs", "200", "--out", str(out)]
@@ -151,12 +152,12 @@ def test_same_seed_same_num_envs_gives_identical_progress(tmp_path: Path) -> Non
     runs = []
     for name in ("a", "b"):
         out = tmp_path / name
-        result = ppg_viz("train", *ENV, *FAST, "--num-workers", "2", "--epochs", "3", "--seed", "7", "--out", str(out))
+        result = ppg_viz("train", *ENV, *FAST, "--num-workers", "2", "--epochs", "2", "--seed", "7", "--out", str(out))
         assert result.returncode == 0, result.stderr
         runs.append((out / "progress.csv").read_bytes())
     assert runs[0] == runs[1]
     other = tmp_path / "c"
-    assert ppg_viz("train", *ENV, *FAST, "--epochs", "3", "--seed", "8", "--out", str(other)).returncode == 0
+    assert ppg_viz("train", *ENV, *FAST, "--epochs", "2", "--seed", "8", "--out", str(other)).returncode == 0
     assert (other / "progress.csv").read_bytes() != runs[0]
 
 

@@ -108,11 +108,25 @@ def assert_same(left: object, right: object, where: str) -> None:
         assert left == right, where
 
 
-@pytest.mark.parametrize("env", ["HopperBulletEnv-v0", "Hopper-v5"])
-def test_a_run_killed_in_every_phase_and_resumed_is_the_uninterrupted_run(env: str, tmp_path: Path) -> None:
+EVERY_PHASE = ("rollout@1", "policy@1", "value@1", "rows@1", "writing@2", "renaming@2")
+
+
+@pytest.mark.parametrize(
+    ("env", "kills", "from_outside"),
+    [
+        # The default run kills each env in half the phases, so that every phase is killed
+        # once on one of the two simulators; -m slow kills both in every phase.
+        ("HopperBulletEnv-v0", ("rollout@1", "value@1", "writing@2"), ("worker",)),
+        ("Hopper-v5", ("policy@1", "rows@1", "renaming@2"), ("process",)),
+        pytest.param("HopperBulletEnv-v0", EVERY_PHASE, ("process", "worker"), marks=pytest.mark.slow),
+        pytest.param("Hopper-v5", EVERY_PHASE, ("process", "worker"), marks=pytest.mark.slow),
+    ],
+)
+def test_a_run_killed_in_every_phase_and_resumed_is_the_uninterrupted_run(
+    env: str, kills: tuple[str, ...], from_outside: tuple[str, ...], tmp_path: Path
+) -> None:
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     assert run(env, whole).returncode == 0
-    kills = ["rollout@1", "policy@1", "value@1", "rows@1", "writing@2", "renaming@2"]
     for number, kill in enumerate(kills):
         resuming = ["--resume"] if number else []
         result = run(env, cut, *resuming, "--kill", kill)
@@ -122,14 +136,16 @@ def test_a_run_killed_in_every_phase_and_resumed_is_the_uninterrupted_run(env: s
             assert rows[-1].startswith("1,"), "the kill came after epoch 1's row was written"
         if kill == "writing@2":
             assert (cut / "checkpoints" / "last.pt.tmp").stat().st_size > 0, "a half-written checkpoint is left"
-    assert resumed_then_killed(env, cut, worker=False).returncode == -signal.SIGKILL
-    stopped = resumed_then_killed(env, cut, worker=True)
-    assert stopped.returncode == 0 and stopped.stdout.strip() == "env_worker_died", stopped.stderr[-2000:]
+    if "process" in from_outside:
+        assert resumed_then_killed(env, cut, worker=False).returncode == -signal.SIGKILL
+    if "worker" in from_outside:
+        stopped = resumed_then_killed(env, cut, worker=True)
+        assert stopped.returncode == 0 and stopped.stdout.strip() == "env_worker_died", stopped.stderr[-2000:]
     result = run(env, cut, "--resume")
     assert result.returncode == 0, result.stderr[-2000:]
     kinds = [json.loads(line)["kind"] for line in (cut / "events.jsonl").read_text().splitlines()]
     assert "resume_inexact" not in kinds
-    assert resumes(cut) == len(kills) + 2  # after each kill, the two from outside included
+    assert resumes(cut) == len(kills) + len(from_outside)  # after each kill, those from outside included
     assert (cut / "progress.csv").read_bytes() == (whole / "progress.csv").read_bytes()
     events = comparable_events(whole)
     assert {"control", "early_stop"} <= {event["kind"] for event in events}, "the kills cut epochs with events"

@@ -188,3 +188,26 @@ def test_import_is_light_and_adds_no_app_module() -> None:
         )
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[] None", "no heavy import, and no top-level module named app"
+
+
+def test_a_policy_that_acts_otherwise_than_the_loss_sees_it_is_flagged(tmp_path: Path) -> None:
+    """Dropout is off while SB3 collects (eval mode) and on in train(): at the first step
+    theta = theta_old and still |d| is large, and the run's events say why it may be."""
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    class DropoutFeatures(BaseFeaturesExtractor):
+        def __init__(self, observation_space, features_dim: int = 32) -> None:
+            super().__init__(observation_space, features_dim)
+            self.net = torch.nn.Sequential(
+                torch.nn.Linear(observation_space.shape[0], features_dim), torch.nn.Dropout(0.5), torch.nn.Tanh()
+            )
+
+        def forward(self, observations: torch.Tensor) -> torch.Tensor:
+            return self.net(observations)
+
+    model = PPO("MlpPolicy", "Pendulum-v1", seed=0, policy_kwargs={"features_extractor_class": DropoutFeatures},
+                **SETUP)  # fmt: skip
+    model.learn(256, callback=PlaneCallback(tmp_path / "run"))
+    run = read_run(tmp_path / "run" / "run.rrd")
+    assert run.scalar("health/max_abs_d_first_step")["value"].iloc[0] > 1e-2
+    assert run.events["text"].str.contains("dropout, batch norm or a stochastic layer").any()

@@ -29,10 +29,10 @@ chromium:
 test: setup chromium
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/pytest -n 2
+	$(BIN)/pytest -n 2 --dist loadgroup
 
 test-all: setup chromium
-	$(BIN)/pytest -n 2 -m ''
+	$(BIN)/pytest -n 2 --dist loadgroup -m ''
 
 # `make bench` runs the command of every table in docs/benchmarks.md, in its order. Lab latency,
 # replay and recording size read RUN, a 1M-step HopperBulletEnv-v0 run trained once (its run.rrd

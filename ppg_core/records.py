@@ -86,7 +86,8 @@ class IterationRecord:
     """For a loop that steps on minibatches (Stable-Baselines3, CleanRL): the pass over the
     roll-out (their "epoch"); None for ppg-viz's own full-batch iterations."""
     minibatch: int | None = None
-    """For such a loop: the gradient steps taken in this roll-out so far."""
+    """For such a loop: the gradient steps of this roll-out taken when the snapshot's last
+    points were evaluated."""
 
     @property
     def advantages(self) -> np.ndarray:

@@ -33,10 +33,15 @@ CHROMIUM_FLAGS = [
 ]
 URL = re.compile(r"(http://127\.0\.0\.1:\d+/\?url=\S+)")
 
-pytestmark = pytest.mark.skipif(
-    shutil.which("chromium") is None and not os.environ.get("CI"),
-    reason="Debian's chromium is not installed (make test installs it)",
-)
+pytestmark = [
+    pytest.mark.skipif(
+        shutil.which("chromium") is None and not os.environ.get("CI"),
+        reason="Debian's chromium is not installed (make test installs it)",
+    ),
+    # One browser at a time: two software-rendered Chromiums on 2 cores starve each other
+    # past Playwright's timeouts (make test runs pytest -n 2 --dist loadgroup).
+    pytest.mark.xdist_group("browser"),
+]
 
 
 def start(*args: str) -> tuple[subprocess.Popen[str], str]:

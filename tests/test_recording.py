@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun as rr
 from rerun.chunk import RrdReader
 
 from ppg_core.config import TrainConfig
@@ -128,3 +129,38 @@ def test_killed_run_leaves_a_file_that_replays_to_its_last_epoch(tmp_path: Path)
     returns = run.scalar("epoch/return/mean")
     assert check.messages > 0
     assert returns["epoch"].max() >= epochs_done - 2, "at most the epoch in flight is lost (flushed every epoch)"
+
+
+def test_the_live_view_gets_every_epochs_cloud_and_the_plane_says_which(tmp_path: Path) -> None:
+    """run.rrd keeps epoch 0's cloud only; the live stream (here a second file) gets every
+    snapshot of epochs 1 and 2 too, subsampled, labelled with epoch, iteration and how many
+    points; replay at epochs 1 and 2 says that the cloud it draws is an earlier epoch's."""
+    from ppg_viz.rerun.recorder import LIVE_POINTS
+
+    run_dir, live_file = tmp_path / "run", tmp_path / "live.rrd"
+    recorder = RerunRecorder(
+        run_dir / "run.rrd", budget=PlaneBudget(KeepSchedule(first_epochs=1, every_epochs=50)),
+        live_sink=lambda: rr.FileSink(str(live_file)),
+    )  # fmt: skip
+    seen = Recorder()
+    config = TrainConfig(env="InvertedPendulumBulletEnv-v0", epochs=3, steps_per_epoch=1200, num_envs=2,
+                         max_iterations=4, value_iterations=2, robot_every=0)  # fmt: skip
+    Trainer(config, run_dir=run_dir, observers=[seen, QueuedObserver(recorder)]).run()
+    live, kept = read_run(live_file), read_run(run_dir / "run.rrd")
+    assert sorted(kept.points["epoch"].unique()) == [0]
+    assert sorted(live.points["update"]) == [record.update for record in seen.iterations], "every snapshot, live"
+    sizes = {epoch: {row["log_ratio"].size for _, row in group.iterrows()} for epoch, group in live.points.groupby("epoch")}
+    assert sizes == {0: {1200}, 1: {LIVE_POINTS}, 2: {LIVE_POINTS}}
+    labels = label_texts(live_file)
+    assert "epoch 0, iteration 3" in labels and f"epoch 2, iteration 3 ({LIVE_POINTS} of 1200 points)" in labels
+    replayed = label_texts(run_dir / "run.rrd")
+    assert "epoch 0, iteration 0" in replayed
+    assert any(text.startswith("epoch 2: run.rrd keeps no cloud of it") for text in replayed), replayed
+
+
+def label_texts(path: Path) -> list[str]:
+    texts = []
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.entity_path.lstrip("/") == "plane/label":
+            texts += [row[0] for row in chunk.to_record_batch().column("Points2D:labels").to_pylist() if row]
+    return texts

@@ -15,7 +15,7 @@ import pytest
 from ppg_core.config import TrainConfig
 from ppg_core.control import Control
 from ppg_core.settings import SETTING_RANGES, SettingRange, Settings, SettingsError
-from ppg_viz.cli import parse
+from ppg_viz.commands import parse
 from ppg_viz.viser.control_room import ControlRoom
 
 from .conftest import free_port

@@ -34,8 +34,8 @@ from ppg_core.plane import classify_points
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo, Settings
 from ppg_core.settings import KeepSchedule
 
-from ..palette import KL_COLOURS, OBJECTIVE_COLOURS
-from ..plane_geometry import PlaneLines
+from ..palette import AXIS_LINE, CLIP_LINE, KL_COLOURS, OBJECTIVE_COLOURS
+from ..plane_geometry import X_EXTENT, Y_EXTENT, PlaneLines
 from .blueprint import blueprint
 from .compact import CompactionError, compact_recording
 from .live import LIVE_FLUSH_SECS, LIVE_HANG_SECS
@@ -74,6 +74,30 @@ def snapshot_scalars(record: IterationRecord, rule: ClipRule) -> dict[str, float
         "counts/clip_upper": clip_upper,
         "counts/clip_lower": clip_lower,
     }
+
+
+LABEL_AT = np.array([[-0.45 * X_EXTENT, Y_EXTENT + 0.03]], np.float32)
+"""Where the plane's snapshot label is drawn: top left, above the axes' end."""
+
+LIVE_POINTS = 1000
+"""The live view's cloud of a snapshot whose epoch run.rrd keeps no cloud of: an even
+subsample of this many points, so that the live plane always shows the epoch being trained
+(every snapshot, at 1/4 of a 4000-sample epoch's points) and the rerun server's memory
+stays small."""
+
+
+def snapshot_label(record: IterationRecord, *, shown: int, points: str | None = None) -> str:
+    """What the plane says of the cloud it draws: which snapshot, and how much of it."""
+    total = int(record.log_ratio.shape[0])
+    if record.pass_index is None:
+        text = f"epoch {record.epoch}, iteration {record.iteration}"
+    elif points == "loss":  # a library's minibatch loop (ppg_viz.api)
+        text = f"roll-out {record.epoch}, pass {record.pass_index + 1}: as the loss saw them"
+    else:
+        text = f"roll-out {record.epoch}, after {record.minibatch} steps: the whole roll-out re-evaluated"
+    if shown < total:
+        text += f" ({shown} of {total} points)"
+    return text
 
 
 class LiveLink(Protocol):
@@ -152,6 +176,7 @@ class RerunRecorder(BaseObserver):
         scalars_batch_secs: float = 5.0,
         extra_scalars: Callable[[IterationRecord], dict[str, float]] | None = None,
         library_run: bool = False,
+        live_sink: Callable[[], rr.FileSink | rr.GrpcSink] | None = None,
     ) -> None:
         self.rrd_path = rrd_path
         self.live = live
@@ -166,6 +191,8 @@ class RerunRecorder(BaseObserver):
         self.scalars_batch_secs = scalars_batch_secs
         self.extra_scalars = extra_scalars
         self.library_run = library_run
+        self.live_sink = live_sink
+        """Where the live stream goes instead of ``grpc_url`` (a second file: what a live view was sent)."""
         """The run is a library's (SB3, CleanRL): its layout adds the health check."""
         """A library's run adds scalars to each snapshot (:mod:`ppg_viz.api`): ``record -> {path: value}``."""
         self.recording: rr.RecordingStream | None = None
@@ -181,6 +208,11 @@ class RerunRecorder(BaseObserver):
         self._pending_since = 0.0
         self._pending_points: list[IterationRecord] = []
         self._pending_points_since = 0.0
+        self._pending_live_points: list[IterationRecord] = []
+        """Snapshots of epochs the file keeps no cloud of: the live view gets them subsampled."""
+        self._pending_live_points_since = 0.0
+        self._epoch_first_update: dict[int, int] = {}
+        self._points_meaning: str | None = None
         self._settings: Settings | None = None
         self._rule: ClipRule = PPG_CLIP
         self._last_update = 0
@@ -197,6 +229,7 @@ class RerunRecorder(BaseObserver):
     def on_run_start(self, info: RunInfo) -> None:
         self._rule = algorithm(info.algo).clip_rule
         self._info = info
+        self._points_meaning = info.config.get("points")
         self._settings = info.settings
         self.file_path = self.rrd_path
         if info.start_epoch > 0 and self.rrd_path.exists():  # a resumed run continues in a file of its own
@@ -205,7 +238,9 @@ class RerunRecorder(BaseObserver):
                 part += 1
             self.file_path = candidate
         self.recording = self._open(rr.FileSink(str(self.file_path)))
-        if self.grpc_url is not None:
+        if self.live_sink is not None:
+            self.live_recording = self._open(self.live_sink())
+        elif self.grpc_url is not None:
             self.live_recording = self._open(rr.GrpcSink(self.grpc_url))
         if self.live is not None:
             threading.Thread(target=self._watch_live, name="live-stream-watchdog", daemon=True).start()
@@ -284,6 +319,7 @@ class RerunRecorder(BaseObserver):
                 )
                 log_clip(stream, lines)
         now = time.monotonic()
+        self._epoch_first_update.setdefault(record.epoch, record.update)
         if not self._pending:
             self._pending_since = now
         self._pending.append(record)
@@ -293,6 +329,12 @@ class RerunRecorder(BaseObserver):
             self._pending_points.append(record)
             if record.final or now - self._pending_points_since >= self.points_batch_secs:
                 self._flush_points()
+        elif self.live_recording is not None:  # the live view shows the present, subsampled
+            if not self._pending_live_points:
+                self._pending_live_points_since = now
+            self._pending_live_points.append(record)
+            if record.final or now - self._pending_live_points_since >= self.points_batch_secs:
+                self._flush_live_points()
         if record.final or now - self._pending_since >= self.scalars_batch_secs:
             self._flush_scalars()
 
@@ -304,6 +346,12 @@ class RerunRecorder(BaseObserver):
         records, self._pending_points = self._pending_points, []
         for stream in self._streams() if records else []:
             self._log_points(stream, records)
+        self._flush_live_points()
+
+    def _flush_live_points(self) -> None:
+        records, self._pending_live_points = self._pending_live_points, []
+        if records and self.live_recording is not None:
+            self._log_points(self.live_recording, records, limit=LIVE_POINTS)
 
     def _flush_scalars(self) -> None:
         records, self._pending = self._pending, []
@@ -323,24 +371,27 @@ class RerunRecorder(BaseObserver):
             for path, column in columns.items():
                 stream.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=column))
 
-    def _subsample(self, count: int) -> np.ndarray | None:
-        limit = self.budget.max_points
+    def _subsample(self, count: int, limit: int | None = None) -> np.ndarray | None:
+        limits = [value for value in (self.budget.max_points, limit) if value is not None]
+        limit = min(limits) if limits else None
         if limit is None or count <= limit:
             return None
         return np.linspace(0, count - 1, limit).round().astype(np.int64)
 
-    def _log_points(self, recording: rr.RecordingStream, records: list[IterationRecord]) -> None:
+    def _log_points(self, recording: rr.RecordingStream, records: list[IterationRecord], limit: int | None = None) -> None:
         # ppg-viz's own epochs share one batch; a library's minibatch loop has one per pass.
         first, start = records[0], 0
         for end in range(1, len(records) + 1):
             if end == len(records) or records[end].batch is not first.batch:
-                self._log_points_of_batch(recording, records[start:end])
+                self._log_points_of_batch(recording, records[start:end], limit)
                 if end < len(records):
                     first, start = records[end], end
 
-    def _log_points_of_batch(self, recording: rr.RecordingStream, records: list[IterationRecord]) -> None:
+    def _log_points_of_batch(
+        self, recording: rr.RecordingStream, records: list[IterationRecord], limit: int | None = None
+    ) -> None:
         batch = records[0].batch
-        chosen = self._subsample(batch.advantages.shape[0])
+        chosen = self._subsample(batch.advantages.shape[0], limit)
         pick = (lambda array: array) if chosen is None else (lambda array: array[chosen])
         advantages = pick(batch.advantages)
         positions, class_ids, ratios, lengths = [], [], [], []
@@ -363,6 +414,19 @@ class RerunRecorder(BaseObserver):
             ratio=np.concatenate(ratios).astype(np.float32),
         ).partition(lengths)
         recording.send_columns("plane/points", indexes=times, columns=[*points, *radii, *facts])
+        # The plane says which snapshot its cloud is, and how much of it is drawn.
+        labels = [snapshot_label(record, shown=length, points=self._points_meaning) for record, length in zip(records, lengths, strict=True)]
+        recording.send_columns(
+            "plane/label",
+            indexes=times,
+            columns=rr.Points2D.columns(
+                positions=np.tile(LABEL_AT, (len(labels), 1)),
+                labels=labels,
+                show_labels=[True] * len(labels),
+                radii=np.full(len(labels), -0.1, np.float32),
+                colors=np.tile(np.array(AXIS_LINE, np.uint8), (len(labels), 1)),
+            ),
+        )
         if self._episode_columns_epoch.get(id(recording)) != (batch.epoch, id(batch)):
             # Per-point facts of the roll-out, once per kept batch and stream (the same for all its snapshots).
             self._episode_columns_epoch[id(recording)] = (batch.epoch, id(batch))
@@ -400,6 +464,31 @@ class RerunRecorder(BaseObserver):
             values |= {"return/mean": returns.mean(), "return/min": returns.min(), "return/max": returns.max()}
             values["length"] = record.episode_lengths.mean()
         values = {name: value for name, value in values.items() if math.isfinite(value)}  # a library's run has no value fit
+        if not self.budget.epochs.keeps(record.epoch):
+            # Replay draws the last kept cloud at this epoch: the plane says so (the file only;
+            # the live view got this epoch's own cloud, subsampled).
+            kept = self.budget.epochs
+            self._set_time(
+                self.recording,
+                update=self._epoch_first_update.get(record.epoch, self._last_update),
+                epoch=record.epoch,
+                iteration=0,
+                env_steps=record.env_steps,
+            )
+            self.recording.log(
+                "plane/label",
+                rr.Points2D(
+                    [LABEL_AT],
+                    labels=[
+                        f"epoch {record.epoch}: run.rrd keeps no cloud of it (it keeps the first {kept.first_epochs} "
+                        f"epochs and every {kept.every_epochs}th): the points are an earlier epoch's"
+                    ],
+                    show_labels=True,
+                    radii=[-0.1],
+                    colors=[CLIP_LINE],
+                ),
+            )
+        self._epoch_first_update.pop(record.epoch, None)
         for stream in self._streams():
             self._set_time(
                 stream, update=self._last_update, epoch=record.epoch, iteration=0, env_steps=record.env_steps

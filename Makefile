@@ -29,7 +29,7 @@ chromium:
 test: setup chromium
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/pytest -n 2 --dist loadgroup
+	$(BIN)/pytest -n 2 --dist loadgroup --durations=15
 
 test-all: setup chromium
 	$(BIN)/pytest -n 2 --dist loadgroup -m ''

@@ -31,6 +31,9 @@ CHROMIUM_FLAGS = [
     "--disable-sync",
     "--no-first-run",
 ]
+PAGE_TIMEOUT_MS = 90_000
+"""Playwright's wait for a click or a screenshot: a software-rendered page on a busy 2-core
+machine (the other test worker training beside it) takes longer than its default 30 s."""
 URL = re.compile(r"(http://127\.0\.0\.1:\d+/\?url=\S+)")
 
 pytestmark = [
@@ -97,6 +100,7 @@ def screenshot_of_viewer(
     with sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
         page = browser.new_page(viewport={"width": 1600, "height": 900})
+        page.set_default_timeout(PAGE_TIMEOUT_MS)
         page.goto(url)
         page.wait_for_selector("canvas", timeout=60_000)
         deadline = time.monotonic() + wait_secs
@@ -225,6 +229,7 @@ def test_replay_of_a_saved_file(tmp_path: Path) -> None:
     assert_shows_the_plane(image)
 
 
+@pytest.mark.slow  # a minute; tests/test_sb3.py checks what the file holds, the replay test above the viewer
 def test_replay_of_a_stable_baselines3_run(tmp_path: Path) -> None:
     """An SB3 PPO run recorded by the callback replays with the live view's layout: PPO's lines,
     PPG's faint, the quadrant colours."""
@@ -245,6 +250,7 @@ def test_replay_of_a_stable_baselines3_run(tmp_path: Path) -> None:
 CONTROL_URL = re.compile(r"control room: (http://127\.0\.0\.1:\d+/)")
 
 
+@pytest.mark.slow  # 1.5-2 minutes on 2 cores; tests/test_control_room.py drives the same page's server in-process
 def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> None:
     from playwright.sync_api import expect, sync_playwright
 
@@ -267,6 +273,8 @@ def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> Non
         with sync_playwright() as playwright:
             browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
             first, second = browser.new_page(viewport={"width": 1400, "height": 1000}), browser.new_page()
+            for page in (first, second):
+                page.set_default_timeout(PAGE_TIMEOUT_MS)
             first.goto(url)
             second.goto(url)
             expect(first.get_by_text("InvertedPendulumBulletEnv-v0").first).to_be_visible(timeout=60_000)
@@ -307,6 +315,7 @@ def test_control_room_steers_a_live_run_from_two_browsers(tmp_path: Path) -> Non
     assert '"kind": "control"' not in events, "the refused bound was never applied"
 
 
+@pytest.mark.slow  # 1.5 minutes on 2 cores; tests/test_demo.py and test_lessons.py check the lessons in-process
 def test_lesson_page_teaches(tmp_path: Path) -> None:
     from playwright.sync_api import expect, sync_playwright
 
@@ -322,6 +331,7 @@ def test_lesson_page_teaches(tmp_path: Path) -> None:
         with sync_playwright() as playwright:
             browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
             page = browser.new_page(viewport={"width": 1500, "height": 2400})
+            page.set_default_timeout(PAGE_TIMEOUT_MS)
             page.goto(match.group(1))
             expect(page.get_by_text("1 of 6: The four quadrants").first).to_be_visible(timeout=60_000)
             expect(page.get_by_text("PPG iteration 80: Q1").first).to_be_visible(timeout=60_000)

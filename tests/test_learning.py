@@ -24,7 +24,7 @@ RANDOM_RETURN = 28.0
 THRESHOLD = 150.0
 
 
-@pytest.mark.parametrize("algo", ["ppg", "ppo"])
+@pytest.mark.parametrize("algo", ["ppg", pytest.param("ppo", marks=pytest.mark.slow)])
 def test_learns_to_balance(tmp_path: Path, algo: str) -> None:
     recorder = Recorder()
     config = TrainConfig(env="InvertedPendulumBulletEnv-v0", algo=algo, epochs=12, steps_per_epoch=2000, num_envs=2)

@@ -156,6 +156,7 @@ class RobotRenderer(BaseObserver):
         self.on_lost = on_lost
         """Told once, with a sentence saying what happened, when the render process dies."""
         self.lost = False
+        self._lost_lock = threading.Lock()
         self.pose_sinks = list(pose_sinks)
         self.clips_from_states = 0
         self.every_epochs = every_epochs
@@ -233,7 +234,10 @@ class RobotRenderer(BaseObserver):
     def _report_lost(self, process: mp.process.BaseProcess) -> None:
         from ppg_core.vector_env import exit_description
 
-        self.lost = True
+        with self._lost_lock:  # the reader and the run's end may both find it dead: say it once
+            if self.lost:
+                return
+            self.lost = True
         self._busy.clear()
         if self.on_lost is not None:
             self.on_lost(
@@ -271,6 +275,8 @@ class RobotRenderer(BaseObserver):
             self._process.join(timeout=10)
             if self._process.is_alive():
                 self._process.kill()
+            elif self._process.exitcode != 0:  # it died before it was told to stop: in the last epoch
+                self._report_lost(self._process)
         if self._frames is not None:
             with contextlib.suppress(Exception):
                 self._frames.put(None, timeout=1)

@@ -146,6 +146,7 @@ def test_a_run_interrupted_in_its_first_epoch_names_no_kept_epoch(tmp_path: Path
     ], stderr
 
 
+@pytest.mark.slow  # 1.5 minutes; the default run has tests/test_reproducibility.py (1, 2, 4 workers) and test_exact_resume.py (same seed, separate processes)
 def test_same_seed_same_num_envs_gives_identical_progress(tmp_path: Path) -> None:
     # Two worker processes answer in any order; the file must not depend on it. Exact on any CPU:
     # both runs are on this machine, and the same seed makes the same operations in the same order.

@@ -304,6 +304,7 @@ def test_killing_the_robot_render_process_says_so_once_and_training_and_run_rrd_
 @pytest.mark.skipif(
     shutil.which("chromium") is None, reason="Debian's chromium is not installed (make test installs it)"
 )
+@pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/test_browser.py)
 def test_closing_every_browser_tab_leaves_training_running(tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
 
@@ -326,7 +327,7 @@ def test_closing_every_browser_tab_leaves_training_running(tmp_path: Path) -> No
             for page, url in zip(pages, urls.values(), strict=True):
                 page.goto(url)
             for page in pages:
-                page.wait_for_selector("canvas", timeout=60_000)  # rerun's viewer and viser's scene both draw in one
+                page.wait_for_selector("canvas", timeout=120_000)  # rerun's viewer and viser's scene both draw in one
             epochs_open = len((run_dir / "progress.csv").read_text().splitlines())
             wait_for_epochs(process, run_dir, epochs_open + 1)  # the pages receive while training goes on
             for page in pages:

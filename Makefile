@@ -51,6 +51,8 @@ bench: setup chromium $(RUN)/run.rrd
 	$(BIN)/python bench/grid_overhead.py --env HopperBulletEnv-v0 --epochs 5 --repeats 3
 	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 10 --rounds 2
 	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 6 --rounds 2 --robot-every 2
+	$(BIN)/python bench/sb3_overhead.py --steps 20480 --rounds 3
+	$(BIN)/python bench/sb3_overhead.py --modes loss/epoch loss/step rollout/epoch rollout/step --rounds 3
 	$(BIN)/python bench/whatif.py
 	$(BIN)/python bench/whatif.py --env AntBulletEnv-v0
 	$(BIN)/python bench/lab_latency.py --run-dir $(RUN) --rrd $(RUN)/run.rrd

@@ -47,8 +47,8 @@ import numpy as np
 import torch
 from torch.distributions import Categorical, Distribution, Independent, Normal, kl_divergence
 
-from ppg_core.diagnostics import PlaneStatistics
-from ppg_core.plane import NO_CLIP, PPG_CLIP, PPO_CLIP, ClipRule, kl_k1, kl_k3, objective_split, plane_counts
+from ppg_core.diagnostics import PlaneStatistics, snapshot_statistics
+from ppg_core.plane import NO_CLIP, PPG_CLIP, PPO_CLIP, ClipRule
 from ppg_core.records import EpochBatch, EpochRecord, EventRecord, IterationRecord, RunInfo, frozen_array
 from ppg_core.settings import KeepSchedule, Settings
 
@@ -663,20 +663,11 @@ class PlaneLogger:
     def _statistics(
         self, advantages: torch.Tensor, log_ratio: torch.Tensor, kl: np.ndarray, kl_reverse: np.ndarray, entropy: np.ndarray
     ) -> PlaneStatistics:
-        d = log_ratio.double()
-        objective_pos, objective_neg = objective_split(ppo_terms(advantages, log_ratio, self.clip_range), advantages)
-        k1 = kl_k1(d).item()
-        return PlaneStatistics(
-            counts=plane_counts(
-                advantages, log_ratio, upper=self.settings.upper, lower=self.settings.lower,
-                clip_ratio=self.clip_range,
-            ),
-            objective_pos=objective_pos,
-            objective_neg=objective_neg,
-            objective=objective_pos + objective_neg,
-            kl_k1=k1,
-            mean_d=-k1,
-            kl_k3=kl_k3(d).item(),
+        return snapshot_statistics(
+            advantages=advantages,
+            log_ratio=log_ratio,
+            terms=ppo_terms(advantages, log_ratio, self.clip_range),
+            settings=self.settings,
             kl_exact=float(kl.mean()) if kl.size else math.nan,
             kl_exact_reverse=float(kl_reverse.mean()) if kl_reverse.size else math.nan,
             entropy=float(entropy.mean()) if entropy.size else math.nan,

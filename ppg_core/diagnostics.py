@@ -66,6 +66,31 @@ def plane_statistics(
         policy, policy_old: pi_theta and pi_old on the roll-out states.
         settings: the bounds in force, for the clip counts of both rules.
     """
+    return snapshot_statistics(
+        advantages=advantages,
+        log_ratio=log_ratio,
+        terms=terms,
+        settings=settings,
+        kl_exact=gaussian_kl(policy.mean, policy.log_std, policy_old.mean, policy_old.log_std).item(),
+        kl_exact_reverse=gaussian_kl(policy_old.mean, policy_old.log_std, policy.mean, policy.log_std).item(),
+        entropy=gaussian_entropy(policy.log_std.double()).item(),
+    )
+
+
+@torch.no_grad()
+def snapshot_statistics(
+    *,
+    advantages: torch.Tensor,
+    log_ratio: torch.Tensor,
+    terms: torch.Tensor,
+    settings: Settings,
+    kl_exact: float,
+    kl_exact_reverse: float,
+    entropy: float,
+) -> PlaneStatistics:
+    """A snapshot's counts, objective split and KL estimators, with the exact KL and the entropy
+    given: :func:`plane_statistics` computes them for ppg-viz's Gaussian policy, a library's
+    run (:mod:`ppg_viz.api`) from its own distributions."""
     d = log_ratio.double()  # the KL estimators in float64: k1 decides the early stop
     objective_pos, objective_neg = objective_split(terms, advantages)
     k1 = kl_k1(d).item()
@@ -79,7 +104,7 @@ def plane_statistics(
         kl_k1=k1,
         mean_d=-k1,
         kl_k3=kl_k3(d).item(),
-        kl_exact=gaussian_kl(policy.mean, policy.log_std, policy_old.mean, policy_old.log_std).item(),
-        kl_exact_reverse=gaussian_kl(policy_old.mean, policy_old.log_std, policy.mean, policy.log_std).item(),
-        entropy=gaussian_entropy(policy.log_std.double()).item(),
+        kl_exact=kl_exact,
+        kl_exact_reverse=kl_exact_reverse,
+        entropy=entropy,
     )

@@ -477,7 +477,7 @@ class PlaneLogger:
                 rollout.max_abs_d_first_step = float(d.abs().max())
                 if rollout.max_abs_d_first_step > HEALTH_TOLERANCE:
                     self._note(
-                        "control",
+                        "health",
                         f"first step of roll-out {rollout.epoch}: |d| up to {rollout.max_abs_d_first_step:.3g} where "
                         "theta = theta_old (float rounding gives < 1e-6): the policy acts differently than the "
                         "loss evaluates it (dropout, batch norm or a stochastic layer?)",
@@ -543,7 +543,7 @@ class PlaneLogger:
         """Finish the last roll-out and write the file out (also at interpreter exit)."""
         if self.closed:
             return
-        with contextlib.suppress(PlaneLogError), self._guard():
+        with self._guard():
             self._finish_rollout()
         self.closed = True
         _OPEN.discard(self)

@@ -154,6 +154,7 @@ EventKind = Literal[
     "live_view_lost",
     "live_view_back",
     "robot_view_lost",
+    "health",
 ]
 
 

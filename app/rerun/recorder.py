@@ -535,6 +535,7 @@ class RerunRecorder(BaseObserver):
             "live_view_lost": rr.TextLogLevel.WARN,
             "live_view_back": rr.TextLogLevel.WARN,
             "robot_view_lost": rr.TextLogLevel.WARN,
+            "health": rr.TextLogLevel.WARN,
             "control": rr.TextLogLevel.WARN,
         }.get(record.kind, rr.TextLogLevel.INFO)
         text = rr.TextLog(f"[{record.kind}] epoch {record.epoch}: {record.message}", level=level)

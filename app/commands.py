@@ -160,6 +160,11 @@ class TrainCommand:
         return run_dir
 
     def run(self) -> int:
+        # Bad input is said before torch, rerun and the simulators load (a second or two): with
+        # --no-viewer too, and before anything is started or written.
+        self.ports.check()
+        config, run_dir = self.config, self.check()
+
         from .rerun.live import LiveView, quiet_rerun_logs
 
         quiet_rerun_logs()  # before rerun's bindings load: they read RUST_LOG once
@@ -172,8 +177,6 @@ class TrainCommand:
         from .rerun.recorder import PlaneBudget, RerunRecorder
         from .robot import RobotRenderer
 
-        self.ports.check()  # with --no-viewer too: bad input is said before anything starts
-        config, run_dir = self.config, self.check()
         servers: list[Server] = []
         viewer = start_viewer(self.serve, self.ports, hint=" (train without it: --no-viewer)") if self.viewer else None
         live = LiveView(viewer, run_dir / "run.rrd") if viewer is not None else None
@@ -313,12 +316,13 @@ class OpenCommand:
     torch's threads spinning against it for the same cores made re-runs many times slower (docs/benchmarks.md)."""
 
     def run(self) -> int:
-        from .viser.open_run import RunBrowser, check_run_dir
+        from ppg_core.run_files import check_run_dir
 
         try:
-            check_run_dir(self.run_dir)
+            check_run_dir(self.run_dir)  # before viser and torch load: bad input is said at once
         except ConfigError as error:
             fail(str(error))
+        from .viser.open_run import RunBrowser
         warn_if_public(self.serve.host)
         use_torch_threads(self.torch_threads)
         browser = RunBrowser(self.run_dir, host=self.serve.host, port=self.port)

@@ -15,16 +15,15 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Literal, TypeGuard, get_args
+from typing import TypeGuard, get_args
 
 import torch
 
+from ppg_core.choices import DEFAULT_POLICY_ITERATIONS as ITERATIONS
+from ppg_core.choices import AlgorithmName as AlgorithmName  # re-exported: the registry's keys
 from ppg_core.plane import CLIP_RULES as CLIP_RULES  # the rules are the plane's; re-exported beside the algorithms
 from ppg_core.plane import NO_CLIP, PPG_CLIP, PPO_CLIP, ClipRule
 from ppg_core.settings import Settings
-
-AlgorithmName = Literal["ppg", "ppo", "vpg", "ppg-nclip", "ppo-nclip"]
-"""The names the CLI's ``--algo`` accepts: the keys of :data:`ALGORITHMS`."""
 
 Objective = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, Settings], torch.Tensor]
 """``(logp [N], logp_old [N], adv [N], settings) -> terms [N]``, differentiable in ``logp``."""
@@ -100,11 +99,11 @@ class Algorithm:
 
 
 ALGORITHMS: Mapping[AlgorithmName, Algorithm] = {
-    "ppg": Algorithm("ppg", loss_ppg, PPG_CLIP, 80, True, "clipped in the advantage-policy plane"),
-    "ppo": Algorithm("ppo", loss_ppo, PPO_CLIP, 80, True, "clipped probability ratio"),
-    "vpg": Algorithm("vpg", loss_vpg, NO_CLIP, 1, False, "one policy-gradient step"),
-    "ppg-nclip": Algorithm("ppg-nclip", loss_ppg_nclip, NO_CLIP, 80, True, "PPG without clipping"),
-    "ppo-nclip": Algorithm("ppo-nclip", loss_ppo_nclip, NO_CLIP, 80, True, "PPO without clipping"),
+    "ppg": Algorithm("ppg", loss_ppg, PPG_CLIP, ITERATIONS["ppg"], True, "clipped in the advantage-policy plane"),
+    "ppo": Algorithm("ppo", loss_ppo, PPO_CLIP, ITERATIONS["ppo"], True, "clipped probability ratio"),
+    "vpg": Algorithm("vpg", loss_vpg, NO_CLIP, ITERATIONS["vpg"], False, "one policy-gradient step"),
+    "ppg-nclip": Algorithm("ppg-nclip", loss_ppg_nclip, NO_CLIP, ITERATIONS["ppg-nclip"], True, "PPG without clipping"),
+    "ppo-nclip": Algorithm("ppo-nclip", loss_ppo_nclip, NO_CLIP, ITERATIONS["ppo-nclip"], True, "PPO without clipping"),
 }
 
 NAMES: tuple[AlgorithmName, ...] = get_args(AlgorithmName)

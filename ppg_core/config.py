@@ -12,13 +12,17 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, get_args
+from typing import TYPE_CHECKING, Annotated, Any, get_args
 
 from typing_extensions import Doc
 
-from ppg_core.algorithms import ALGORITHMS, AlgorithmName, algorithm
-from ppg_core.networks import Activation, PolicySpec
+# The names and defaults, not the algorithms and networks: the config (and the CLI's checks of
+# bad input) loads without torch.
+from ppg_core.choices import DEFAULT_POLICY_ITERATIONS, Activation, AlgorithmName
 from ppg_core.settings import SETTING_RANGES, ConfigError, KeepSchedule, Settings, setting_default, setting_help
+
+if TYPE_CHECKING:
+    from ppg_core.networks import PolicySpec
 
 __all__ = ["ConfigError", "TrainConfig", "usable_cores"]
 
@@ -125,7 +129,7 @@ class TrainConfig:
         """n of Algorithm 1: 1 for VPG, 80 otherwise, unless set."""
         if self.max_iterations is not None:
             return self.max_iterations
-        return algorithm(self.algo).default_iterations
+        return DEFAULT_POLICY_ITERATIONS[self.algo]
 
     @property
     def settings(self) -> Settings:
@@ -136,6 +140,8 @@ class TrainConfig:
     @property
     def policy_spec(self) -> PolicySpec:
         """The policy network this run builds (:func:`ppg_core.networks.build_policy`)."""
+        from ppg_core.networks import PolicySpec
+
         return PolicySpec(self.hidden_sizes, self.activation, self.log_std_init)
 
     @property
@@ -161,8 +167,8 @@ class TrainConfig:
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the first problem and its fix (a :class:`ppg_core.settings.SettingsError`
         for a steerable setting, in the wording every form uses)."""
-        if self.algo not in ALGORITHMS:
-            raise ConfigError(f"--algo {self.algo!r} is unknown: choose one of {', '.join(ALGORITHMS)}")
+        if self.algo not in get_args(AlgorithmName):
+            raise ConfigError(f"--algo {self.algo!r} is unknown: choose one of {', '.join(get_args(AlgorithmName))}")
         problems = [
             (self.steps_per_epoch <= 0, f"--steps-per-epoch must be positive, got {self.steps_per_epoch}"),
             (self.num_envs <= 0, f"--num-envs must be positive, got {self.num_envs}"),

@@ -15,16 +15,14 @@ import copy
 import itertools
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Final, Literal, get_args
+from typing import Any, Final, get_args
 
 import numpy as np
 import torch
 from torch import nn
 
+from ppg_core.choices import Activation as Activation  # re-exported beside the modules it names
 from ppg_core.gaussian import gaussian_log_prob
-
-Activation = Literal["tanh", "relu"]
-"""The hidden layers' nonlinearity (the paper's: tanh)."""
 
 ACTIVATIONS: Final[dict[str, Callable[[], nn.Module]]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
 """Each :data:`Activation`'s torch module."""

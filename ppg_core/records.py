@@ -10,13 +10,15 @@ import logging
 import queue
 import threading
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 
-from ppg_core.algorithms import AlgorithmName
-from ppg_core.diagnostics import PlaneStatistics
+from ppg_core.choices import AlgorithmName
 from ppg_core.settings import Settings  # here too: the records carry it
+
+if TYPE_CHECKING:  # the records load without torch: the run files read them at the CLI's edge
+    from ppg_core.diagnostics import PlaneStatistics
 
 logger = logging.getLogger(__name__)
 

@@ -37,8 +37,6 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from ppg_core.config import ConfigError, TrainConfig
 from ppg_core.records import EpochRecord, EventRecord
 
@@ -278,6 +276,8 @@ class RunFiles:
             raise ConfigError(
                 f"--resume {self.run_dir}: no checkpoints/last.pt; the run ended before its first epoch, start it anew"
             )
+        import torch  # here, not at the top: the CLI reads a run's config and checks its flags without torch
+
         try:
             state = torch.load(path, weights_only=True, map_location="cpu")
         except Exception as error:
@@ -366,9 +366,24 @@ def _redone(line: bytes, epochs_done: int) -> bool:
     return event.get("kind") in REDONE_EVENT_KINDS and event["epoch"] >= epochs_done
 
 
+def check_run_dir(run_dir: Path) -> dict[str, Any]:
+    """The folder's config.json (what ``ppg-viz open`` shows), or a :class:`ConfigError` saying what the folder lacks."""
+    if not run_dir.is_dir():
+        raise ConfigError(f"{run_dir}: no such run folder; pass the folder a ppg-viz train run wrote (runs/...)")
+    config_path = run_dir / "config.json"
+    if not config_path.is_file():
+        raise ConfigError(f"{run_dir} has no config.json: it is not a ppg-viz run folder")
+    try:
+        return json.loads(config_path.read_text())
+    except json.JSONDecodeError as error:
+        raise ConfigError(f"{config_path} is not valid JSON ({error.msg}); the folder is damaged") from None
+
+
 def _torch_bytes(payload: dict[str, Any]) -> bytes:
     """Serialized in memory first, so a failed write is a plain OSError with its errno
     (torch's own file writer reports a full disk as a RuntimeError without one)."""
+    import torch
+
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     return buffer.getvalue()

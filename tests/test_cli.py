@@ -68,6 +68,23 @@ def test_bad_flags_get_one_line_and_exit_2(tmp_path: Path, flags: list[str], fra
     assert not out.exists(), "nothing is written for bad input"
 
 
+def test_bad_flags_are_said_before_torch_rerun_and_viser_load(tmp_path: Path) -> None:
+    """A person waits for a typo's message: every check of ``train`` runs before torch, rerun and
+    viser load (the message came after 5 s here while they loaded first; now under one)."""
+    code = (
+        "import sys\n"
+        "from ppg_viz.commands import main\n"
+        "try:\n"
+        f"    main(['train', '--plane-every', '0', '--out', {str(tmp_path / 'out')!r}])\n"
+        "except SystemExit as error:\n"
+        "    print(error.code, sorted(name for name in ('torch', 'rerun', 'viser', 'ray') if name in sys.modules))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.stdout.split("\n")[0] == "2 []", result.stdout + result.stderr
+    assert result.stderr.strip() == "ppg-viz: error: --plane-every must be positive, got 0"
+    assert not (tmp_path / "out").exists()
+
+
 def test_existing_out_is_never_overwritten(tmp_path: Path) -> None:
     out = tmp_path / "out"
     out.mkdir()

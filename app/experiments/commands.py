@@ -226,10 +226,7 @@ class EvalCommand:
 
 def evaluate(command: EvalCommand) -> int:
     """``ppg-viz eval``: writes eval.csv and eval.json (and eval.rrd) beside each run."""
-    import ray
-
     from .eval import evaluate_many, load_policy
-    from .grid import check_address, connect_ray
 
     try:
         if not command.run_dirs:
@@ -240,6 +237,10 @@ def evaluate(command: EvalCommand) -> int:
             raise GridInputError(f"--record must be >= 0, got {command.record}")
         for run_dir in command.run_dirs:
             load_policy(run_dir)
+        import ray  # after the run folders are checked: loading Ray takes seconds
+
+        from .grid import check_address, connect_ray
+
         if command.address is not None:
             check_address(command.address)
         connect_ray(command.address)
@@ -276,12 +277,11 @@ class ReportCommand:
 
 def report(command: ReportCommand) -> int:
     """``ppg-viz report``: a grid still running or partly failed reports what is there and names what is missing."""
-    from .report import write_report
-
     try:
         manifest = load_manifest(command.grid_dir, what="report")
     except GridInputError as error:
         return _bad_input("report", error)
+    from .report import write_report  # matplotlib and the statistics: after the checks of bad input
     path = write_report(command.grid_dir, manifest)
     print(f"report: {path} (table1.md, table1.csv, figures, grid.rrd)")
     return 0

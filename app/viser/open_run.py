@@ -8,7 +8,6 @@ in the live control room, on the folder's kept batches.
 
 from __future__ import annotations
 
-import json
 import threading
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from ppg_core.algorithms import algorithm
-from ppg_core.config import ConfigError
+from ppg_core.run_files import check_run_dir
 
 from ..palette import KL_COLOURS, OBJECTIVE_COLOURS
 from ..plane_geometry import PlaneLines
@@ -27,19 +26,6 @@ from .plane_plot import add_curves, add_plane, css, show_plane
 from .plane_scene import PlaneScene
 
 DEFAULT_PORT = 8080
-
-
-def check_run_dir(run_dir: Path) -> dict:
-    """The folder's config, or a :class:`ConfigError` saying what the folder lacks."""
-    if not run_dir.is_dir():
-        raise ConfigError(f"{run_dir}: no such run folder; pass the folder a ppg-viz train run wrote (runs/...)")
-    config_path = run_dir / "config.json"
-    if not config_path.is_file():
-        raise ConfigError(f"{run_dir} has no config.json: it is not a ppg-viz run folder")
-    try:
-        return json.loads(config_path.read_text())
-    except json.JSONDecodeError as error:
-        raise ConfigError(f"{config_path} is not valid JSON ({error.msg}); the folder is damaged") from None
 
 
 class RunBrowser(ViserPage):

@@ -22,13 +22,17 @@ import argparse
 import os
 import signal
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ppg_core import run_files
 from ppg_core.config import TrainConfig
 from ppg_core.records import BaseObserver, EpochRecord, IterationRecord, RunInfo
-from ppg_core.trainer import Trainer
 from ppg_core.vector_env import VectorEnv
+
+if TYPE_CHECKING:
+    # Imported in main(), not here: each env worker process imports this script as its main
+    # module (multiprocessing's spawn), and would load torch for nothing.
+    from ppg_core.trainer import Trainer
 
 PHASES = ("rollout", "policy", "value", "rows", "writing", "renaming")
 STEER_EPOCH = 1
@@ -128,6 +132,8 @@ def arm(trainer: Trainer, phase: str, epoch: int) -> None:
 
 
 def main() -> None:
+    from ppg_core.trainer import Trainer
+
     parser = argparse.ArgumentParser()
     parser.add_argument("env")
     parser.add_argument("run_dir", type=Path)

@@ -1,4 +1,7 @@
-"""The live view and the replay in a real browser: Debian's Chromium, driven by Playwright.
+"""The replay, the control room and the lessons in a real browser: Debian's Chromium, driven by Playwright.
+
+The live view of a training run is seen in Chromium in tests/test_faults.py, which then closes
+its tabs (one training run and one browser for both: each costs a minute or more on 2 cores).
 
 Screenshots are kept in test-artifacts/ for a person to look at.
 """
@@ -102,7 +105,7 @@ def screenshot_of_viewer(
         page = browser.new_page(viewport={"width": 1600, "height": 900})
         page.set_default_timeout(PAGE_TIMEOUT_MS)
         page.goto(url)
-        page.wait_for_selector("canvas", timeout=60_000)
+        page.wait_for_selector("canvas", timeout=120_000)
         deadline = time.monotonic() + wait_secs
         while True:
             time.sleep(2.0)  # the wasm viewer needs 20-30 s on 2 cores to start and draw
@@ -196,20 +199,6 @@ def assert_shows_the_plane(image: np.ndarray) -> None:
     colours = len(np.unique(image.reshape(-1, 3), axis=0))
     assert colours > 50, f"blank-looking canvas: {colours} colours"
     assert class_coloured_pixels(image) >= 200, "the plane's points are not drawn"
-
-
-def test_live_view_of_a_training_run(tmp_path: Path) -> None:
-    process, url = start(
-        "train", "--env", "InvertedPendulumBulletEnv-v0", "--epochs", "60", "--steps-per-epoch", "1000", "--num-envs", "2",
-        "--robot-every", "1", "--robot-frames", "20", "--no-open", "--out", str(tmp_path / "run"),
-        *port_flags("--port", "--web-port", "--control-port"),
-    )  # fmt: skip
-    try:
-        image = screenshot_of_viewer(url, "live_view")
-        assert process.poll() is None, "still training while the page shows it"
-    finally:
-        stop(process)
-    assert_shows_the_plane(image)
 
 
 def test_replay_of_a_saved_file(tmp_path: Path) -> None:

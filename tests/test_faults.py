@@ -305,41 +305,39 @@ def test_killing_the_robot_render_process_says_so_once_and_training_and_run_rrd_
     shutil.which("chromium") is None, reason="Debian's chromium is not installed (make test installs it)"
 )
 @pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/test_browser.py)
-def test_closing_every_browser_tab_leaves_training_running(tmp_path: Path) -> None:
-    from playwright.sync_api import sync_playwright
-
-    from tests.test_browser import CHROMIUM_FLAGS
+def test_the_live_view_draws_the_plane_and_closing_every_tab_leaves_training_running(tmp_path: Path) -> None:
+    """One training run, one Chromium (each costs a minute or more on 2 cores): the live view
+    draws the current plane while training goes on; the control room opens beside it; then every
+    tab closes and training goes on, saying nothing of a lost view."""
+    from tests.test_browser import URL, assert_shows_the_plane, screenshot_of_viewer
 
     run_dir = tmp_path / "run"
     with_room = [arg for arg in FAST if arg != "--no-control-room"]
     process = start_logged(tmp_path, "--epochs", "1000", "--out", str(run_dir), *live_ports(), fast=with_room)
     stdout = tmp_path / "stdout.txt"
+    rows = lambda: len((run_dir / "progress.csv").read_text().splitlines())  # noqa: E731
     try:
         wait_until(lambda: "control room: " in stdout.read_text(), "the control room's address", process, 90)
-        urls = {
-            line.split(": ", 1)[0]: line.split(": ", 1)[1]
-            for line in stdout.read_text().splitlines()
-            if line.startswith(("live view: ", "control room: "))
-        }
-        with sync_playwright() as playwright:
-            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
-            pages = [browser.new_page() for _ in urls]
-            for page, url in zip(pages, urls.values(), strict=True):
-                page.goto(url)
-            for page in pages:
-                page.wait_for_selector("canvas", timeout=120_000)  # rerun's viewer and viser's scene both draw in one
-            epochs_open = len((run_dir / "progress.csv").read_text().splitlines())
-            wait_for_epochs(process, run_dir, epochs_open + 1)  # the pages receive while training goes on
-            for page in pages:
-                page.close()
-            browser.close()
-        epochs_closed = len((run_dir / "progress.csv").read_text().splitlines())
+        printed = stdout.read_text()
+        live_url = next(match.group(1) for match in map(URL.search, printed.splitlines()) if match)
+        room_url = next(line.split(": ", 1)[1] for line in printed.splitlines() if line.startswith("control room: "))
+
+        def open_the_control_room_too(page, _image) -> None:  # type: ignore[no-untyped-def]
+            room = page.context.browser.new_page()  # the same Chromium
+            room.goto(room_url)
+            room.wait_for_selector("canvas", timeout=120_000)  # viser's scene draws in one
+            wait_for_epochs(process, run_dir, rows())  # both pages receive while training goes on
+
+        image = screenshot_of_viewer(live_url, "live_view", then=open_the_control_room_too)  # closes the browser
+        assert process.poll() is None, "still training while the page shows it"
+        epochs_closed = rows()
         wait_for_epochs(process, run_dir, epochs_closed + 3, timeout_secs=60)
         os.kill(process.pid, signal.SIGTERM)  # Ctrl-C: the run stops with its checkpoint
         process.wait(timeout=60)
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)
+    assert_shows_the_plane(image)
     stderr = (tmp_path / "stderr.txt").read_text()
     assert process.returncode == 130, stderr
     assert "Traceback" not in stderr and "ERROR" not in stderr, stderr

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Concatenate, ParamSpec, Protocol
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 
 from ppg_core.algorithms import PPG_CLIP, ClipRule, algorithm
@@ -408,10 +409,12 @@ class RerunRecorder(BaseObserver):
         ).partition(lengths)
         # One radius per snapshot: rerun repeats the last radius over all the points.
         radii = rr.Points2D.columns(radii=np.full(len(lengths), -1.6, np.float32))
-        # d and r by name, so that selecting a point in the viewer lists them beside A.
+        # d and r by name, so that selecting a point in the viewer lists them beside A. As arrow
+        # arrays: given numpy, rerun 0.41 makes a Python list per value (1.2 s for an epoch of
+        # 80 x 4000 points, against 3 ms).
         facts = rr.AnyValues.columns(  # type: ignore[attr-defined]
-            log_ratio=np.concatenate([position[:, 1] for position in positions]).astype(np.float32),
-            ratio=np.concatenate(ratios).astype(np.float32),
+            log_ratio=pa.array(np.concatenate([position[:, 1] for position in positions]).astype(np.float32)),
+            ratio=pa.array(np.concatenate(ratios).astype(np.float32)),
         ).partition(lengths)
         recording.send_columns("plane/points", indexes=times, columns=[*points, *radii, *facts])
         # The plane says which snapshot its cloud is, and how much of it is drawn.

@@ -33,6 +33,9 @@ CHROMIUM_FLAGS = [
     "--disable-component-update",
     "--disable-sync",
     "--no-first-run",
+    # Compile rerun's wasm viewer function by function as it runs: its page shows in about half
+    # the time (12 s against 20 s idle here; minutes on a loaded 2-core machine otherwise).
+    "--js-flags=--wasm-lazy-compilation",
 ]
 PAGE_TIMEOUT_MS = 90_000
 """Playwright's wait for a click or a screenshot: a software-rendered page on a busy 2-core
@@ -105,7 +108,7 @@ def screenshot_of_viewer(
         page = browser.new_page(viewport={"width": 1600, "height": 900})
         page.set_default_timeout(PAGE_TIMEOUT_MS)
         page.goto(url)
-        page.wait_for_selector("canvas", timeout=120_000)
+        page.wait_for_selector("canvas", timeout=180_000)
         deadline = time.monotonic() + wait_secs
         while True:
             time.sleep(2.0)  # the wasm viewer needs 20-30 s on 2 cores to start and draw

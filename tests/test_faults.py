@@ -132,14 +132,16 @@ def test_killing_an_env_worker_stops_the_run_with_one_line_and_resume_continues(
     assert rows == list(range(epochs_done + 1))
 
 
-def start_logged(folder: Path, *args: str, fast: list[str] = FAST) -> subprocess.Popen[str]:
-    """``ppg-viz train`` with its stdout and stderr in files of ``folder`` (read while it runs)."""
+def start_logged(folder: Path, *args: str, fast: list[str] = FAST, niceness: int = 0) -> subprocess.Popen[str]:
+    """``ppg-viz train`` with its stdout and stderr in files of ``folder`` (read while it runs),
+    at ``niceness`` (its servers and workers too)."""
     return subprocess.Popen(
         [sys.executable, "-m", "ppg_viz.cli", "train", *fast, *args],
         stdout=(folder / "stdout.txt").open("w"),
         stderr=(folder / "stderr.txt").open("w"),
         text=True,
         start_new_session=True,
+        preexec_fn=(lambda: os.nice(niceness)) if niceness else None,
     )
 
 
@@ -313,7 +315,14 @@ def test_the_live_view_draws_the_plane_and_closing_every_tab_leaves_training_run
 
     run_dir = tmp_path / "run"
     with_room = [arg for arg in FAST if arg != "--no-control-room"]
-    process = start_logged(tmp_path, "--epochs", "1000", "--out", str(run_dir), *live_ports(), fast=with_room)
+    # The trainer in one process, below the browser's priority, at a person's pace of epochs:
+    # beside the other test worker, a software-rendered Chromium starved by 4 busy processes, and
+    # fed 6 epochs a second of 400 steps, took over 2 minutes to show rerun's page (23 s now).
+    with_room[with_room.index("--num-workers") + 1] = "1"
+    with_room[with_room.index("--steps-per-epoch") + 1] = "2000"
+    process = start_logged(
+        tmp_path, "--epochs", "1000", "--out", str(run_dir), *live_ports(), fast=with_room, niceness=10
+    )
     stdout = tmp_path / "stdout.txt"
     rows = lambda: len((run_dir / "progress.csv").read_text().splitlines())  # noqa: E731
     try:

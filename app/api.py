@@ -91,18 +91,35 @@ def per_sample(values: torch.Tensor, count: int) -> torch.Tensor:
     return values.reshape(count, -1).sum(dim=1) if values.dim() > 1 else values
 
 
-def take(distribution: Distribution, indices: torch.Tensor) -> Distribution:
-    """The distribution of the samples ``indices`` (a batch of a Normal, an Independent Normal or a Categorical)."""
+def parameters_of(distribution: Distribution) -> dict[str, torch.Tensor]:
+    """The tensors that define a Normal, an Independent Normal or a Categorical, each with the
+    batch as its first dimension (see :func:`rebuilt`)."""
     if isinstance(distribution, Normal):
-        return Normal(distribution.loc[indices], distribution.scale[indices], validate_args=False)
+        return {"loc": distribution.loc, "scale": distribution.scale}
     if isinstance(distribution, Categorical):
-        return Categorical(logits=distribution.logits[indices], validate_args=False)
+        return {"logits": distribution.logits}
     if isinstance(distribution, Independent):
-        return Independent(take(distribution.base_dist, indices), distribution.reinterpreted_batch_ndims)
+        return parameters_of(distribution.base_dist)
     raise PlaneLogError(
         f"exact KL needs a Normal or Categorical distribution, got {type(distribution).__name__}: "
         "pass distribution_old=None for the estimators only"
     )
+
+
+def rebuilt(like: Distribution, parameters: dict[str, torch.Tensor]) -> Distribution:
+    """A distribution of ``like``'s kind with other :func:`parameters_of` (another batch of samples)."""
+    if isinstance(like, Normal):
+        return Normal(parameters["loc"], parameters["scale"], validate_args=False)
+    if isinstance(like, Categorical):
+        return Categorical(logits=parameters["logits"], validate_args=False)
+    if isinstance(like, Independent):
+        return Independent(rebuilt(like.base_dist, parameters), like.reinterpreted_batch_ndims, validate_args=False)
+    raise PlaneLogError(f"exact KL needs a Normal or Categorical distribution, got {type(like).__name__}")
+
+
+def take(distribution: Distribution, indices: torch.Tensor | np.ndarray) -> Distribution:
+    """The distribution of the samples ``indices`` (a batch of a Normal, an Independent Normal or a Categorical)."""
+    return rebuilt(distribution, {name: value[indices] for name, value in parameters_of(distribution).items()})
 
 
 @torch.no_grad()
@@ -133,7 +150,8 @@ def ppo_terms(advantages: torch.Tensor, log_ratio: torch.Tensor, clip_range: flo
 
 
 def check_finite(name: str, values: torch.Tensor) -> None:
-    bad = ~torch.isfinite(values)
+    # In numpy: a minibatch's check is a microsecond there, tens in torch's op dispatch.
+    bad = ~np.isfinite(values.detach().numpy())
     if bool(bad.any()):
         raise PlaneLogError(
             f"{name} holds {int(bad.sum())} NaN or infinite value(s) of {values.numel()}: "
@@ -194,9 +212,10 @@ class _Rollout:
     seen: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     pass_advantages: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     pass_log_ratio: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
-    pass_kl: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    pass_kl_reverse: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    pass_entropy: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    pass_distribution: dict[str, torch.Tensor] | None = None
+    """The parameters of pi_theta as each sample's step saw it, this pass (:func:`parameters_of`):
+    the exact KL and the entropy are computed once per snapshot from them, not at every step."""
+    pass_has_distribution: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
     @property
     def count(self) -> int:
@@ -207,9 +226,40 @@ class _Rollout:
         self.seen = np.zeros(count, bool)
         self.pass_advantages = np.zeros(count, np.float32)
         self.pass_log_ratio = np.zeros(count, np.float32)
-        self.pass_kl = np.full(count, math.nan)
-        self.pass_kl_reverse = np.full(count, math.nan)
-        self.pass_entropy = np.full(count, math.nan)
+        self.pass_has_distribution = np.zeros(count, bool)
+
+    def keep_distribution(self, distribution: Distribution, index: torch.Tensor, picked: np.ndarray) -> None:
+        """Keep the parameters of the step's pi_theta for its samples ``index``."""
+        with torch.no_grad():
+            for name, value in parameters_of(distribution).items():
+                if value.dim() == 0 or value.shape[0] != index.shape[0]:
+                    raise PlaneLogError(
+                        f"distribution's {name} has shape {tuple(value.shape)}: give pi_theta on the "
+                        f"minibatch's {index.shape[0]} states (batch first)"
+                    )
+                if self.pass_distribution is None:
+                    self.pass_distribution = {}
+                buffer = self.pass_distribution.get(name)
+                if buffer is None or buffer.shape[1:] != value.shape[1:] or buffer.dtype != value.dtype:
+                    buffer = self.pass_distribution[name] = torch.zeros((self.count, *value.shape[1:]), dtype=value.dtype)
+                buffer[index] = value.detach().to("cpu")
+        self.pass_has_distribution[picked] = True
+
+    def pass_kl_and_entropy(self, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per chosen sample: KL(new || old), KL(old || new) and the entropy of pi_theta as its
+        step saw it (NaN where a step gave no distribution)."""
+        nan = np.full(chosen.shape[0], math.nan)
+        if (
+            self.distribution_old is None
+            or self.pass_distribution is None
+            or chosen.size == 0
+            or not self.pass_has_distribution[chosen].all()
+        ):
+            return nan, nan, nan
+        index = torch.from_numpy(chosen)
+        new = rebuilt(self.distribution_old, {name: value[index] for name, value in self.pass_distribution.items()})
+        forward, reverse, entropy = exact_kl_and_entropy(new, take(self.distribution_old, index), chosen.shape[0])
+        return forward.numpy(), reverse.numpy(), entropy.numpy()
 
 
 class PlaneLogger:
@@ -459,18 +509,18 @@ class PlaneLogger:
             rollout = self._rollout
             if rollout is None:
                 raise PlaneLogError("step() before rollout(): tell the roll-out first (after computing the advantages)")
-            index = torch.as_tensor(np.asarray(indices.detach().cpu() if isinstance(indices, torch.Tensor) else indices))
-            index = index.reshape(-1).long()
-            size = int(index.shape[0])
-            if size == 0 or int(index.min()) < 0 or int(index.max()) >= rollout.count:
+            picked = np.asarray(indices.detach().cpu() if isinstance(indices, torch.Tensor) else indices)
+            picked = picked.reshape(-1).astype(np.int64, copy=False)
+            size = int(picked.shape[0])
+            if size == 0 or int(picked.min()) < 0 or int(picked.max()) >= rollout.count:
                 raise PlaneLogError(
                     f"indices must pick samples 0..{rollout.count - 1} of this roll-out, got "
-                    f"{'none' if size == 0 else f'{int(index.min())}..{int(index.max())}'} (the roll-out told to rollout() has {rollout.count})"
+                    f"{'none' if size == 0 else f'{int(picked.min())}..{int(picked.max())}'} (the roll-out told to rollout() has {rollout.count})"
                 )
+            index = torch.from_numpy(picked)
             adv = as_vector("advantages", advantages, size)
             new = as_vector("log_prob", log_prob, size, grad_ok=True)
             d = new - rollout.log_prob_old[index]  # the loss's own subtraction, in float32
-            picked = index.numpy()
             if rollout.seen[picked].any():  # a sample comes again: the previous pass is over
                 self._end_pass()
             if rollout.steps == 0:
@@ -489,12 +539,7 @@ class PlaneLogger:
                 rollout.pass_advantages[picked] = adv.numpy()
                 rollout.pass_log_ratio[picked] = d.numpy()
                 if distribution is not None and rollout.distribution_old is not None:
-                    forward, reverse, entropy = exact_kl_and_entropy(
-                        distribution, take(rollout.distribution_old, index), size
-                    )
-                    rollout.pass_kl[picked] = forward.numpy()
-                    rollout.pass_kl_reverse[picked] = reverse.numpy()
-                    rollout.pass_entropy[picked] = entropy.numpy()
+                    rollout.keep_distribution(distribution, index, picked)
                 if self.every == "step":
                     self._snapshot_loss(final=False, early_stop=early_stop)
                 elif rollout.seen.all():
@@ -632,9 +677,7 @@ class PlaneLogger:
         statistics = self._statistics(
             torch.from_numpy(rollout.pass_advantages[chosen]),
             torch.from_numpy(rollout.pass_log_ratio[chosen]),
-            rollout.pass_kl[chosen],
-            rollout.pass_kl_reverse[chosen],
-            rollout.pass_entropy[chosen],
+            *rollout.pass_kl_and_entropy(chosen),
         )
         self._emit(rollout, chosen, rollout.pass_advantages[chosen], rollout.pass_log_ratio[chosen], statistics,
                    final=final, early_stop=early_stop)

@@ -247,10 +247,12 @@ class PlaneCallback(BaseCallback):
             advantages = torch.as_tensor(model.rollout_buffer.advantages[batch].flatten(), device=model.device)
             if model.normalize_advantage and len(advantages) > 1:  # train()'s own expression
                 advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-            old = torch.as_tensor(model.rollout_buffer.log_probs[batch].flatten(), device=model.device)
-            log_ratio = log_prob.detach() - old
-            approx_kl = torch.mean((torch.exp(log_ratio) - 1) - log_ratio).cpu().numpy()  # train()'s k3
-            early = model.target_kl is not None and bool(approx_kl > 1.5 * model.target_kl)
+            early = False
+            if model.target_kl is not None:  # train()'s k3 and its stop, before the step
+                old = torch.as_tensor(model.rollout_buffer.log_probs[batch].flatten(), device=model.device)
+                log_ratio = log_prob.detach() - old
+                approx_kl = torch.mean((torch.exp(log_ratio) - 1) - log_ratio).cpu().numpy()
+                early = bool(approx_kl > 1.5 * model.target_kl)
         distribution = getattr(model.policy.action_dist, "distribution", None)
         plane.step(
             indices=batch,

@@ -32,7 +32,10 @@ class Args:
     seed: int = 0
 
 
-def time_learn(args: Args, mode: str | None, folder: Path) -> float:
+def time_learn(args: Args, mode: str | None, folder: Path) -> tuple[float, float]:
+    """Wall time and this process's CPU time of ``learn`` (SB3 steps its env in-process: the
+    CPU time holds all of it, the callback's recorder threads included, and is steadier than
+    wall time on a shared machine)."""
     import gymnasium as gym
     import pybullet_envs_gymnasium  # noqa: F401  (registers the Bullet robots)
     from stable_baselines3 import PPO
@@ -44,9 +47,9 @@ def time_learn(args: Args, mode: str | None, folder: Path) -> float:
     if mode is not None:
         points, every = mode.split("/")
         callback = PlaneCallback(folder / f"{mode.replace('/', '-')}-{time.monotonic_ns()}", points=points, every=every)  # type: ignore[arg-type]
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     model.learn(args.steps, callback=callback)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu_start
 
 
 def main(args: Args) -> None:
@@ -55,26 +58,32 @@ def main(args: Args) -> None:
     torch.set_num_threads(1)
     arms: list[str | None] = [None, *args.modes]
     secs: dict[str | None, list[float]] = {arm: [] for arm in arms}
+    cpu: dict[str | None, list[float]] = {arm: [] for arm in arms}
     folder = Path(tempfile.mkdtemp(prefix="ppg-viz-sb3-bench-"))
     try:
         # Warm-up, once per arm: imports (rerun's first load) and the simulator's first start
         # are paid once per process, not per run; they are printed, not counted.
-        warm = {arm: time_learn(args, arm, folder) for arm in arms}
+        warm = {arm: time_learn(args, arm, folder)[0] for arm in arms}
         print("warm-up (one-time imports included): " + ", ".join(f"{arm or 'none'} {secs:.2f} s" for arm, secs in warm.items()))
         for round_number in range(args.rounds):
             for arm in arms if round_number % 2 == 0 else arms[::-1]:
-                secs[arm].append(time_learn(args, arm, folder))
-                print(f"round {round_number + 1} {arm or 'no callback'}: {secs[arm][-1]:.2f} s", flush=True)
+                wall, cpu_secs = time_learn(args, arm, folder)
+                secs[arm].append(wall)
+                cpu[arm].append(cpu_secs)
+                print(f"round {round_number + 1} {arm or 'no callback'}: {wall:.2f} s ({cpu_secs:.2f} s CPU)", flush=True)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
-    base = statistics.median(secs[None])
-    print(f"\n{args.env}, {args.steps} steps per arm, {args.rounds} rounds alternated (median wall time of learn()):")
-    print("| callback | wall time (s) | ratio to none | overhead |")
-    print("|---|---|---|---|")
-    print(f"| none | {base:.2f} | 1.000 | |")
+    base, cpu_base = statistics.median(secs[None]), statistics.median(cpu[None])
+    print(f"\n{args.env}, {args.steps} steps per arm, {args.rounds} rounds alternated (medians of learn()):")
+    print("| callback | wall time (s) | ratio to none | overhead | CPU time (s) | CPU ratio |")
+    print("|---|---|---|---|---|---|")
+    print(f"| none | {base:.2f} | 1.000 | | {cpu_base:.2f} | 1.000 |")
     for mode in args.modes:
-        median = statistics.median(secs[mode])
-        print(f"| {mode} | {median:.2f} | {median / base:.3f} | {100 * (median / base - 1):+.1f}% |")
+        median, cpu_median = statistics.median(secs[mode]), statistics.median(cpu[mode])
+        print(
+            f"| {mode} | {median:.2f} | {median / base:.3f} | {100 * (median / base - 1):+.1f}% "
+            f"| {cpu_median:.2f} | {cpu_median / cpu_base:.3f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -132,16 +132,14 @@ def test_killing_an_env_worker_stops_the_run_with_one_line_and_resume_continues(
     assert rows == list(range(epochs_done + 1))
 
 
-def start_logged(folder: Path, *args: str, fast: list[str] = FAST, niceness: int = 0) -> subprocess.Popen[str]:
-    """``ppg-viz train`` with its stdout and stderr in files of ``folder`` (read while it runs),
-    at ``niceness`` (its servers and workers too)."""
+def start_logged(folder: Path, *args: str, fast: list[str] = FAST) -> subprocess.Popen[str]:
+    """``ppg-viz train`` with its stdout and stderr in files of ``folder`` (read while it runs)."""
     return subprocess.Popen(
         [sys.executable, "-m", "ppg_viz.cli", "train", *fast, *args],
         stdout=(folder / "stdout.txt").open("w"),
         stderr=(folder / "stderr.txt").open("w"),
         text=True,
         start_new_session=True,
-        preexec_fn=(lambda: os.nice(niceness)) if niceness else None,
     )
 
 
@@ -315,14 +313,13 @@ def test_the_live_view_draws_the_plane_and_closing_every_tab_leaves_training_run
 
     run_dir = tmp_path / "run"
     with_room = [arg for arg in FAST if arg != "--no-control-room"]
-    # The trainer in one process, below the browser's priority, at a person's pace of epochs:
-    # beside the other test worker, a software-rendered Chromium starved by 4 busy processes, and
-    # fed 6 epochs a second of 400 steps, took over 2 minutes to show rerun's page (23 s now).
+    # The trainer in one process, at a person's pace of epochs: beside the other test worker, a
+    # software-rendered Chromium starved by 4 busy processes, and fed 6 epochs a second of 400
+    # steps, took over 2 minutes to show rerun's page. (Not niced: that nices its rerun server
+    # too, which then fell behind the page and was restarted.)
     with_room[with_room.index("--num-workers") + 1] = "1"
     with_room[with_room.index("--steps-per-epoch") + 1] = "2000"
-    process = start_logged(
-        tmp_path, "--epochs", "1000", "--out", str(run_dir), *live_ports(), fast=with_room, niceness=10
-    )
+    process = start_logged(tmp_path, "--epochs", "1000", "--out", str(run_dir), *live_ports(), fast=with_room)
     stdout = tmp_path / "stdout.txt"
     rows = lambda: len((run_dir / "progress.csv").read_text().splitlines())  # noqa: E731
     try:
@@ -352,3 +349,60 @@ def test_the_live_view_draws_the_plane_and_closing_every_tab_leaves_training_run
     assert "Traceback" not in stderr and "ERROR" not in stderr, stderr
     assert our_lines(tmp_path) == [], stderr
     assert not {"live_view_lost", "live_view_back"} & {str(event["kind"]) for event in events(run_dir)}
+
+
+@pytest.mark.slow  # 3 minutes: a 45 s stall and two software-rendered pages
+@pytest.mark.skipif(
+    shutil.which("chromium") is None, reason="Debian's chromium is not installed (make test installs it)"
+)
+@pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/test_browser.py)
+def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_path: Path) -> None:
+    """Stopped 45 s, the trainer's stream is dropped by the server and re-connects; the page left
+    open, and a page opened after, draw the four classes in their own colours as before (with
+    the fixed parts sent again, rerun drew them in its default palette)."""
+    from playwright.sync_api import sync_playwright
+
+    from ppg_core.plane import PointClass
+    from tests.test_browser import CHROMIUM_FLAGS, URL, class_pixels
+
+    fast = list(FAST)
+    fast[fast.index("--num-workers") + 1] = "1"
+    fast[fast.index("--steps-per-epoch") + 1] = "2000"
+    process = start_logged(tmp_path, "--epochs", "1000", "--out", str(tmp_path / "run"), *live_ports(), fast=fast)
+    stdout, stderr = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    quadrants = (PointClass.Q1, PointClass.Q2, PointClass.Q3, PointClass.Q4)
+
+    def colours(page, name: str) -> dict[int, int]:  # type: ignore[no-untyped-def]
+        from io import BytesIO
+
+        import numpy as np
+        from PIL import Image
+
+        page.wait_for_timeout(20_000)  # a few epochs drawn
+        image = np.asarray(Image.open(BytesIO(page.screenshot(path=str(tmp_path / f"{name}.png")))).convert("RGB"))
+        return {class_id: int(class_pixels(image, class_id).sum()) for class_id in quadrants}
+
+    try:
+        wait_until(lambda: URL.search(stdout.read_text()) is not None, "the live view's address", process, 90)
+        url = URL.search(stdout.read_text()).group(1)  # type: ignore[union-attr]
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
+            page = browser.new_page(viewport={"width": 1600, "height": 900})
+            page.goto(url)
+            page.wait_for_selector("canvas", timeout=180_000)
+            before = colours(page, "before")
+            os.kill(process.pid, signal.SIGSTOP)  # the trainer only: the rerun server goes on and drops it
+            time.sleep(45)
+            os.kill(process.pid, signal.SIGCONT)
+            wait_until(lambda: "live view re-connected" in stderr.read_text(), "the re-connection", process, 120)
+            after = colours(page, "after")
+            late = browser.new_page(viewport={"width": 1600, "height": 900})
+            late.goto(url)
+            late.wait_for_selector("canvas", timeout=180_000)
+            opened_after = colours(late, "opened_after")
+            browser.close()
+    finally:
+        os.kill(process.pid, signal.SIGCONT)
+        os.killpg(process.pid, signal.SIGKILL)
+    for name, seen in (("before", before), ("after the stall", after), ("opened after it", opened_after)):
+        assert all(seen[class_id] >= 20 for class_id in quadrants), f"{name}: pixels per class colour {seen}"

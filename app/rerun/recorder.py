@@ -261,13 +261,18 @@ class RerunRecorder(BaseObserver):
                 freed = since
                 live.unblock()
 
-    def _open(self, sink: rr.FileSink | rr.GrpcSink) -> rr.RecordingStream:
-        """A stream of this run's recording to ``sink``, with the run's fixed parts sent."""
+    def _open(self, sink: rr.FileSink | rr.GrpcSink, *, fixed_parts: bool = True) -> rr.RecordingStream:
+        """A stream of this run's recording to ``sink``, with the run's fixed parts sent (the
+        static annotation, axes, series styles and config) unless the server holds them already."""
         info = self._info
         assert info is not None
         recording = rr.RecordingStream(APPLICATION_ID, recording_id=Path(info.run_dir).name)
         recording.set_sinks(sink, default_blueprint=blueprint(library_run=self.library_run))
         recording.send_recording_name(f"{info.algo} {info.env_id} seed {info.config.get('seed')}")
+        if not fixed_parts:
+            epoch = max(info.start_epoch, self._last_epoch)
+            self._set_time(recording, update=self._last_update, epoch=epoch, iteration=0, env_steps=self._last_env_steps)
+            return recording
         recording.log(
             "run/config", rr.TextDocument(config_markdown(info), media_type=rr.MediaType.MARKDOWN), static=True
         )
@@ -519,7 +524,11 @@ class RerunRecorder(BaseObserver):
                 self.live_lost = True
                 return
             self.grpc_url = url
-            self.live_recording = self._open(rr.GrpcSink(url))
+            # The server holds the run's fixed parts: the one that dropped the stream from the
+            # first stream, a restarted one from the run's files. Sent again, the plane's class
+            # annotation is not found any more and the viewer draws rerun's default palette
+            # (seen in Chromium after a 45 s stall, and on a page opened after it).
+            self.live_recording = self._open(rr.GrpcSink(url), fixed_parts=False)
             self._episode_columns_epoch.pop(id(self.live_recording), None)
             self._live_sent = False
             return

@@ -7,6 +7,7 @@ What a rerun server holds is read back by a real client of it, ``rerun --save FI
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -404,5 +405,11 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
     finally:
         os.kill(process.pid, signal.SIGCONT)
         os.killpg(process.pid, signal.SIGKILL)
+        # A rerun server the trainer restarted (loaded with this run's files) is in a session of
+        # its own and outlives a SIGKILLed trainer: stop it here.
+        for entry in Path("/proc").iterdir():
+            with contextlib.suppress(OSError, ValueError):
+                if entry.name.isdigit() and str(tmp_path) in command_line(int(entry.name)):
+                    os.killpg(int(entry.name), signal.SIGKILL)
     for name, seen in (("before", before), ("after the stall", after), ("opened after it", opened_after)):
         assert all(seen[class_id] >= 20 for class_id in quadrants), f"{name}: pixels per class colour {seen}"

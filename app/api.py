@@ -230,6 +230,7 @@ class _Rollout:
 
     def keep_distribution(self, distribution: Distribution, index: torch.Tensor, picked: np.ndarray) -> None:
         """Keep the parameters of the step's pi_theta for its samples ``index``."""
+        kept = self.pass_distribution = self.pass_distribution or {}
         with torch.no_grad():
             for name, value in parameters_of(distribution).items():
                 if value.dim() == 0 or value.shape[0] != index.shape[0]:
@@ -237,11 +238,9 @@ class _Rollout:
                         f"distribution's {name} has shape {tuple(value.shape)}: give pi_theta on the "
                         f"minibatch's {index.shape[0]} states (batch first)"
                     )
-                if self.pass_distribution is None:
-                    self.pass_distribution = {}
-                buffer = self.pass_distribution.get(name)
+                buffer = kept.get(name)
                 if buffer is None or buffer.shape[1:] != value.shape[1:] or buffer.dtype != value.dtype:
-                    buffer = self.pass_distribution[name] = torch.zeros((self.count, *value.shape[1:]), dtype=value.dtype)
+                    buffer = kept[name] = torch.zeros((self.count, *value.shape[1:]), dtype=value.dtype)
                 buffer[index] = value.detach().to("cpu")
         self.pass_has_distribution[picked] = True
 

@@ -269,9 +269,10 @@ class RerunRecorder(BaseObserver):
         recording = rr.RecordingStream(APPLICATION_ID, recording_id=Path(info.run_dir).name)
         recording.set_sinks(sink, default_blueprint=blueprint(library_run=self.library_run))
         recording.send_recording_name(f"{info.algo} {info.env_id} seed {info.config.get('seed')}")
+        # The stream's time first: the static parts below ignore it, the clip lines take it.
+        epoch = max(info.start_epoch, self._last_epoch)
+        self._set_time(recording, update=self._last_update, epoch=epoch, iteration=0, env_steps=self._last_env_steps)
         if not fixed_parts:
-            epoch = max(info.start_epoch, self._last_epoch)
-            self._set_time(recording, update=self._last_update, epoch=epoch, iteration=0, env_steps=self._last_env_steps)
             return recording
         recording.log(
             "run/config", rr.TextDocument(config_markdown(info), media_type=rr.MediaType.MARKDOWN), static=True
@@ -290,8 +291,6 @@ class RerunRecorder(BaseObserver):
                 rr.SeriesLines(names=[f"return {name}"], widths=[2.0 if name == "mean" else 1.0]),
                 static=True,
             )
-        epoch = max(info.start_epoch, self._last_epoch)
-        self._set_time(recording, update=self._last_update, epoch=epoch, iteration=0, env_steps=self._last_env_steps)
         assert self._settings is not None
         log_clip(recording, PlaneLines.of_settings(self._rule, self._settings))
         return recording

@@ -156,7 +156,9 @@ class Actor:
         not depend on ``--num-workers``.
         """
         rows = np.asarray(observations, dtype=np.float32)
-        mean = np.stack([self._mean(row) for row in rows])
+        mean = np.empty((len(rows), self.std.shape[0]), dtype=np.float32)
+        for index, row in enumerate(rows):
+            mean[index] = self._mean(row)
         return mean if noise is None else mean + self.std * noise
 
     def _mean(self, hidden: np.ndarray) -> np.ndarray:

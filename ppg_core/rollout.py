@@ -120,6 +120,7 @@ def collect_rollout(
         all_actions[t, part] = actions
         envs.send(group, actions)
 
+    episode_ids = tracker.episode_ids  # changes only where an episode ends
     for group, part in enumerate(groups):
         act(group, 0, observations[part])
     remaining = len(groups)
@@ -138,15 +139,17 @@ def collect_rollout(
         terminated[t, part] = step.terminated
         truncated[t, part] = step.truncated
         finals[t, part] = step.final_observations
-        episode_index[t, part] = tracker.episode_ids[part]
+        episode_index[t, part] = episode_ids[part]
         tracker.returns[part] += step.rewards
         tracker.lengths[part] += 1
-        for offset in np.flatnonzero(step.terminated | step.truncated):
-            env_index = part.start + int(offset)
-            ended.append((t, env_index, float(tracker.returns[env_index]), int(tracker.lengths[env_index])))
-            tracker.returns[env_index] = 0.0
-            tracker.lengths[env_index] = 0
-            tracker.episodes_started[env_index] += 1
+        if step.terminated.any() or step.truncated.any():  # rare: most steps end no episode
+            for offset in np.flatnonzero(step.terminated | step.truncated):
+                env_index = part.start + int(offset)
+                ended.append((t, env_index, float(tracker.returns[env_index]), int(tracker.lengths[env_index])))
+                tracker.returns[env_index] = 0.0
+                tracker.lengths[env_index] = 0
+                tracker.episodes_started[env_index] += 1
+            episode_ids = tracker.episode_ids
         steps_done[group] = t + 1
         if t + 1 < steps_per_env:
             act(group, t + 1, step.observations)

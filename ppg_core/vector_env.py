@@ -1,6 +1,14 @@
 """A vector of envs stepped in worker processes, with gymnasium's same-step autoreset.
 
 Actions are passed to the envs exactly as sampled (see :mod:`ppg_core.envs`).
+
+A step goes over the pipe as raw bytes, not pickled: the float32 actions one way, one float64
+buffer of the step's values back (:meth:`VectorStep.packed`). Every value is a float32,
+float64 or bool, which float64 holds exactly, so the envs and the roll-out see what they
+would in-process. Pickling a step's six small arrays both ways cost the trainer more CPU
+than the rest of its roll-out loop, and on a machine with as many cores as workers every
+microsecond of it is taken from the workers' stepping (docs/benchmarks.md). Other commands
+(replays, close) are pickled as usual: a pickle starts with byte 0x80, a step's tag does not.
 """
 
 from __future__ import annotations
@@ -9,11 +17,13 @@ import contextlib
 import itertools
 import json
 import multiprocessing as mp
+import selectors
 import signal
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
-from multiprocessing.connection import Connection, wait
+from multiprocessing.connection import Connection
+from multiprocessing.reduction import ForkingPickler
 from typing import TypeVar
 
 import numpy as np
@@ -22,6 +32,11 @@ from ppg_core.envs import make_env, quiet_native_output
 from ppg_core.sim import SimulatorProbe, probe_for
 
 _Payload = TypeVar("_Payload")
+
+_STEP = b"ppg-step"
+"""Tags a step command: the float32 actions' bytes follow (8 bytes, so they stay aligned)."""
+_STEPPED = b"ppg-done"
+"""Tags a step's answer: :meth:`VectorStep.packed`'s bytes follow."""
 
 
 class EnvWorkerDied(RuntimeError):
@@ -62,6 +77,32 @@ class VectorStep:
     simulator_state: np.ndarray | None = None
     """``[state_size]`` env 0's simulator state after this step (before any reset), while
     :meth:`VectorEnv.record_states` asks for it; None otherwise."""
+
+    def packed(self) -> bytes:
+        """Every value as float64, in one buffer: observations, final observations, rewards,
+        terminated, truncated, then the simulator state if there is one."""
+        parts = [self.observations.ravel(), self.final_observations.ravel(), self.rewards, self.terminated, self.truncated]
+        if self.simulator_state is not None:
+            parts.append(self.simulator_state)
+        return np.concatenate(parts, dtype=np.float64).tobytes()
+
+    @staticmethod
+    def unpacked(data: bytes, offset: int, envs: int, observation: np.ndarray) -> VectorStep:
+        """The step :meth:`packed` wrote at ``offset`` of ``data``, for ``envs`` envs whose
+        observations have ``observation``'s shape and dtype."""
+        values = np.frombuffer(data, dtype=np.float64, offset=offset)
+        size = envs * observation.size
+        shape = (envs, *observation.shape)
+        flags = values[2 * size : 2 * size + 3 * envs].reshape(3, envs)
+        state = values[2 * size + 3 * envs :]
+        return VectorStep(
+            observations=values[:size].reshape(shape).astype(observation.dtype),
+            rewards=flags[0].copy(),
+            terminated=flags[1] != 0,
+            truncated=flags[2] != 0,
+            final_observations=values[size : 2 * size].reshape(shape).astype(observation.dtype),
+            simulator_state=state.copy() if state.size else None,
+        )
 
     @staticmethod
     def concatenate(parts: list[VectorStep]) -> VectorStep:
@@ -209,10 +250,16 @@ def _worker(
     try:
         group = _EnvGroup(env_id, max_episode_steps, seeds, replays)
         connection.send(("ready", group.first_observations))
+        size = len(group.envs)
         while True:
-            command, payload = connection.recv()
-            if command == "step":
-                connection.send(("ok", group.step(payload)))
+            message = connection.recv_bytes()
+            if message[: len(_STEP)] == _STEP:
+                actions = np.frombuffer(message, dtype=np.float32, offset=len(_STEP)).reshape(size, -1).copy()
+                connection.send_bytes(_STEPPED + group.step(actions).packed())
+                continue
+            command, payload = ForkingPickler.loads(message)
+            if command == "step":  # actions of another dtype than float32, pickled as they are
+                connection.send_bytes(_STEPPED + group.step(payload).packed())
             elif command == "replays":
                 connection.send(("ok", group.replays()))
             elif command == "record":  # no answer: the next step's answers carry the states
@@ -284,7 +331,8 @@ class VectorEnv:
         self._slices: list[slice] = []
         self._local: _EnvGroup | None = None
         self._local_pending = np.empty(0)
-        self._ready: list[Connection] = []
+        self._ready: list[int] = []
+        self._selector: selectors.BaseSelector | None = None
         self.not_restored: list[int] = []
         if self.num_envs == 1 or workers <= 1:
             self._local = _EnvGroup(env_id, max_episode_steps, seeds, replays)
@@ -324,6 +372,10 @@ class VectorEnv:
             raise
         self.first_observations = np.concatenate(firsts)
         self._check_restored(replays)
+        # Registered once: multiprocessing's wait() builds and fills a selector on every call.
+        self._selector = selectors.DefaultSelector()
+        for index, connection in enumerate(self._connections):
+            self._selector.register(connection, selectors.EVENT_READ, index)
 
     def _end_workers(self) -> None:
         """Terminate and join every worker started so far, and close their pipes."""
@@ -339,6 +391,12 @@ class VectorEnv:
             connection.close()
         self._connections.clear()
         self._processes.clear()
+        self._close_selector()
+
+    def _close_selector(self) -> None:
+        if self._selector is not None:
+            self._selector.close()
+            self._selector = None
 
     def _check_restored(self, replays: list[EnvReplay] | None) -> None:
         if replays is not None:
@@ -352,9 +410,14 @@ class VectorEnv:
         """A worker's answer: ``kind`` is what the command sent to it gives (the first
         observations after starting, a :class:`VectorStep` after a step)."""
         try:
-            status, payload = connection.recv()
+            data = connection.recv_bytes()
         except (EOFError, ConnectionResetError) as error:
             raise self._died(self._connections.index(connection)) from error
+        if data[: len(_STEPPED)] == _STEPPED and kind is VectorStep:
+            part = self._slices[self._connections.index(connection)]
+            step = VectorStep.unpacked(data, len(_STEPPED), part.stop - part.start, self.first_observations[0])
+            return step  # type: ignore[return-value]
+        status, payload = ForkingPickler.loads(data)
         if status == "error":
             worker = self._connections.index(connection)
             raise EnvWorkerDied(worker, f"env worker {worker} ({self.env_id}) failed: {payload}")
@@ -397,8 +460,12 @@ class VectorEnv:
         if self._local is not None:
             self._local_pending = actions
             return
+        connection = self._connections[group]
         try:
-            self._connections[group].send(("step", actions))
+            if actions.dtype == np.float32:  # what the roll-out samples: as raw bytes
+                connection.send_bytes(_STEP + np.ascontiguousarray(actions).tobytes())
+            else:
+                connection.send(("step", actions))
         except (BrokenPipeError, ConnectionResetError) as error:
             raise self._died(group) from error
 
@@ -421,10 +488,11 @@ class VectorEnv:
         """
         if self._local is not None:
             return 0, self._local.step(self._local_pending)
+        assert self._selector is not None
         if not self._ready:
-            self._ready = [ready for ready in wait(self._connections) if isinstance(ready, Connection)]
-        connection = self._ready.pop()
-        return self._connections.index(connection), self._receive(connection, VectorStep)
+            self._ready = [key.data for key, _ in self._selector.select()]
+        group = self._ready.pop()
+        return group, self._receive(self._connections[group], VectorStep)
 
     def step(self, actions: np.ndarray) -> VectorStep:
         """Step every env with its row of ``actions [E, act_dim]`` and wait for all."""
@@ -441,7 +509,8 @@ class VectorEnv:
         for connection in self._connections:
             try:
                 connection.send(("close", None))
-                connection.recv()
+                while connection.recv_bytes()[: len(_STEPPED)] == _STEPPED:
+                    pass  # a step nobody read: the roll-out stopped at another worker's death
             except (OSError, EOFError):
                 pass
         for process in self._processes:
@@ -450,6 +519,7 @@ class VectorEnv:
                 process.kill()
         self._connections.clear()
         self._processes.clear()
+        self._close_selector()
 
     def __enter__(self) -> VectorEnv:
         return self

@@ -647,6 +647,10 @@ class PlaneLogger:
             steps_per_second=math.nan,
             epoch_secs=math.nan,
             wall_secs=time.monotonic() - self._started,
+            rollout_secs=math.nan,
+            update_secs=math.nan,
+            policy_secs=math.nan,
+            value_secs=math.nan,
             policy_state={},
         )
         self.recorder.on_epoch(record)

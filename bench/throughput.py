@@ -5,8 +5,10 @@
 
 Prints steps/s of (1) random actions in one env in this process, (2) our training at the
 paper's settings with one env, (3) with the default number of envs and workers, and the
-ratios of (2) and (3) to (1). Raw stepping is measured between the training runs too and
-averaged, since these machines are noisy.
+ratios of (2) and (3) to (1): over whole epochs, and over the roll-out phase alone (Algorithm
+1, line 4), with the seconds per epoch of the update phase (advantages, policy iterations,
+value fit) beside them, from the run's timing.csv. Raw stepping is measured between the
+training runs too and averaged, since these machines are noisy.
 
 With ``--compare-actors`` it times instead the two ways the roll-out can act, in alternating
 runs of the default set-up: the numpy copy of the policy's layers (what an MLP policy uses)
@@ -63,17 +65,41 @@ def raw_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
     return steps / elapsed
 
 
-def training_steps_per_second(config: TrainConfig) -> float:
+@dataclass(frozen=True)
+class Training:
+    """One training run's rates, from its timing.csv (the first epoch skipped: it includes
+    starting the worker processes)."""
+
+    epoch_steps_per_second: float
     """Env steps per wall second over whole epochs (roll-out, policy iterations, value fit)."""
+    rollout_steps_per_second: float
+    """Env steps per wall second of the roll-out phase alone."""
+    update_secs_per_epoch: float
+    """Advantages, policy iterations and value fit (side by side), per epoch."""
+
+
+def train_and_time(config: TrainConfig) -> Training:
     with tempfile.TemporaryDirectory() as folder:
         trainer = Trainer(config, run_dir=Path(folder) / "run")
         trainer.run()
         with open(Path(folder) / "run" / "timing.csv") as handle:
             rows = list(csv.DictReader(handle))
-    # Skip the first epoch: it includes starting the worker processes.
     measured = rows[1:] if len(rows) > 1 else rows
-    seconds = sum(float(row["EpochSecs"]) for row in measured)
-    return len(measured) * config.steps_per_epoch / seconds
+
+    def total(column: str) -> float:
+        return sum(float(row[column]) for row in measured)
+
+    steps = len(measured) * config.steps_per_epoch
+    return Training(
+        epoch_steps_per_second=steps / total("EpochSecs"),
+        rollout_steps_per_second=steps / total("RolloutSecs"),
+        update_secs_per_epoch=total("UpdateSecs") / len(measured),
+    )
+
+
+def training_steps_per_second(config: TrainConfig) -> float:
+    """Env steps per wall second over whole epochs."""
+    return train_and_time(config).epoch_steps_per_second
 
 
 def compare_actors(args: Options) -> None:
@@ -102,12 +128,12 @@ def main(args: Options) -> None:
         return
     raws = [raw_steps_per_second(args.env, args.raw_steps)]
     threads = args.torch_threads
-    single = training_steps_per_second(
+    single = train_and_time(
         TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, num_envs=1, torch_threads=threads)
     )
     raws.append(raw_steps_per_second(args.env, args.raw_steps))
     default = TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, torch_threads=threads)
-    vectorised = training_steps_per_second(default)
+    vectorised = train_and_time(default)
     raws.append(raw_steps_per_second(args.env, args.raw_steps))
     raw = sum(raws) / len(raws)
 
@@ -118,11 +144,15 @@ def main(args: Options) -> None:
     print(
         f"raw random-action stepping, 1 env, 1 process : {raw:8.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in raws)})"
     )
-    print(f"training, 1 env in-process                   : {single:8.0f} steps/s  ratio {single / raw:.2f}")
-    print(
-        f"training, {default.num_envs} envs on {default.workers} workers (default)     : {vectorised:8.0f} steps/s  "
-        f"ratio {vectorised / raw:.2f}"
-    )
+    for name, run in (
+        ("training, 1 env in-process", single),
+        (f"training, {default.num_envs} envs on {default.workers} workers (default)", vectorised),
+    ):
+        print(
+            f"{name:45s}: {run.epoch_steps_per_second:8.0f} steps/s  ratio {run.epoch_steps_per_second / raw:.2f}"
+            f"  | roll-out alone {run.rollout_steps_per_second:6.0f} steps/s, ratio "
+            f"{run.rollout_steps_per_second / raw:.2f} | update {run.update_secs_per_epoch:.2f} s per epoch"
+        )
 
 
 if __name__ == "__main__":

@@ -129,6 +129,15 @@ class EpochRecord:
     epoch_secs: float
     wall_secs: float
     """Since the run (or the resumed part) started."""
+    rollout_secs: float
+    """Of ``epoch_secs``: collecting the roll-out with pi_old (Algorithm 1, line 4)."""
+    update_secs: float
+    """Of ``epoch_secs``, after the roll-out: advantages, then the policy iterations with
+    their observers (lines 5-13) and the value fit (line 15) side by side."""
+    policy_secs: float
+    """Of ``update_secs``: advantages and the policy iterations."""
+    value_secs: float
+    """Of ``update_secs``: the value fit, in its own thread beside the policy iterations."""
     policy_state: dict[str, np.ndarray]
     """The policy's parameters after this epoch's update (read-only copies): what a robot
     renderer or an offline analysis needs to run the current policy."""
@@ -156,6 +165,7 @@ EventKind = Literal[
     "live_view_lost",
     "live_view_back",
     "robot_view_lost",
+    "robot_clip_cut",
     "health",
 ]
 

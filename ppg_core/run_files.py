@@ -5,7 +5,9 @@ Layout (all written by the trainer, at the end of each epoch, before it reports 
 - ``config.json``: the TrainConfig, plus package versions.
 - ``progress.csv``: one row per epoch, Spinning Up's columns plus ours. It holds no wall
   time, so that the same seed, ``--num-envs`` and machine give a byte-identical file.
-- ``timing.csv``: per epoch, the wall-clock columns (Time, EpochSecs, StepsPerSecond).
+- ``timing.csv``: per epoch, the wall-clock columns: Time, EpochSecs, StepsPerSecond;
+  EpochSecs's parts RolloutSecs and UpdateSecs (the rest is saving and observers), and
+  UpdateSecs's PolicySecs and ValueSecs, which run side by side.
 - ``events.jsonl``: every event (early stops, control changes, checkpoints, NaN guard).
 - ``batches/epoch_XXXXX.pt``: for the first and every k-th epoch, the roll-out batch,
   theta_old and the policy optimizer's state before the first step (the what-if lab's input).
@@ -64,7 +66,9 @@ PROGRESS_COLUMNS = (
     "PolicyStd",
     "ExplainedVariance",
 )
-TIMING_COLUMNS = ("Epoch", "Time", "EpochSecs", "StepsPerSecond")
+TIMING_COLUMNS = ("Epoch", "Time", "EpochSecs", "StepsPerSecond", "RolloutSecs", "UpdateSecs", "PolicySecs", "ValueSecs")
+_OLDER_TIMING_WIDTH = 4
+"""timing.csv's rows before it had the phase columns: a resume keeps them."""
 
 
 class RunFolderError(ConfigError):
@@ -193,7 +197,8 @@ class RunFiles:
         """One row to progress.csv and one to timing.csv, both or neither."""
         progress = self.run_dir / "progress.csv"
         size_before = self._append_whole(progress, _csv_line(progress_row(record)))
-        timing = [str(record.epoch), _fmt(record.wall_secs), _fmt(record.epoch_secs), _fmt(record.steps_per_second)]
+        seconds = (record.wall_secs, record.epoch_secs, record.steps_per_second, record.rollout_secs, record.update_secs)
+        timing = [str(record.epoch), *map(_fmt, (*seconds, record.policy_secs, record.value_secs))]
         try:
             timing_size_before = self._append_whole(self.run_dir / "timing.csv", _csv_line(timing))
         except RunFolderError:
@@ -218,8 +223,9 @@ class RunFiles:
             if not path.exists():
                 continue
             rows = list(csv.reader(io.StringIO(_whole_lines(path.read_bytes()).decode())))
+            widths = {len(columns), _OLDER_TIMING_WIDTH} if columns is TIMING_COLUMNS else {len(columns)}
             kept = [list(columns)] + [
-                row for row in rows[1:] if len(row) == len(columns) and row[0].isdigit() and int(row[0]) < epochs_done
+                row for row in rows[1:] if len(row) in widths and row[0].isdigit() and int(row[0]) < epochs_done
             ]
             buffer = io.StringIO()
             csv.writer(buffer).writerows(kept)

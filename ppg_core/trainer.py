@@ -6,6 +6,7 @@ The five algorithms share everything here; they differ only in their row of
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import dataclasses
 import importlib.metadata
@@ -315,15 +316,25 @@ class Trainer:
         if config.robot_every and self.epoch % config.robot_every == 0:
             envs.record_states(config.robot_frames)  # for the robot clips: cheap, and off the render path
         rollout = collect_rollout(envs, self.policy, observations, tracker, config.steps_per_env, rng)
+        rollout_done = time.perf_counter()
         steps = rollout.rewards.size
         self.env_steps += steps
         batch = prepare_batch(
             rollout, self.value, epoch=self.epoch, gamma=config.gamma, gae_lambda=config.gae_lambda
         )
 
-        update = self._policy_iterations(batch)
+        # Line 15's value fit needs the batch only, not what lines 7-13 make of the policy, so
+        # it runs beside them in a thread of its own: torch lets go of the GIL in its kernels,
+        # so on two cores the update takes about as long as the longer of the two. Each op
+        # runs whole in the thread that calls it (one intra-op thread), so every number is
+        # the one the two would give done in turn.
+        with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="value-fit") as pool:
+            value_fit = pool.submit(self._timed_value_fit, batch)
+            update = self._policy_iterations(batch)
+            policy_secs = time.perf_counter() - rollout_done
+            (value_before, value_after, value_steps), value_secs = value_fit.result()
         iterations, early, first, last = update.steps, update.early_stopped, update.first, update.last
-        value_before, value_after, value_steps = self._fit_value(batch)
+        update_done = time.perf_counter()
 
         self.epoch += 1
         self.episodes_started = tracker.episodes_started.copy()
@@ -351,6 +362,10 @@ class Trainer:
             steps_per_second=steps / epoch_secs,
             epoch_secs=epoch_secs,
             wall_secs=time.perf_counter() - started,
+            rollout_secs=rollout_done - epoch_started,
+            update_secs=update_done - rollout_done,
+            policy_secs=policy_secs,
+            value_secs=value_secs,
             policy_state={
                 name: frozen_array(value.detach().numpy().copy()) for name, value in self.policy.state_dict().items()
             },
@@ -421,6 +436,11 @@ class Trainer:
             on_snapshot=emit,
             between_iterations=lambda: self.control.wait_at("iteration"),
         )
+
+    def _timed_value_fit(self, batch: TrainingBatch) -> tuple[tuple[float, float, int], float]:
+        started = time.perf_counter()
+        fitted = self._fit_value(batch)
+        return fitted, time.perf_counter() - started
 
     def _fit_value(self, batch: TrainingBatch) -> tuple[float, float, int]:
         """Line 15: all value steps of MSE to the rewards-to-go, also after an early stop."""

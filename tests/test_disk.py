@@ -116,6 +116,10 @@ def record(epoch: int) -> EpochRecord:
         steps_per_second=1234.5,
         epoch_secs=0.324,
         wall_secs=0.324 * (epoch + 1),
+        rollout_secs=0.2,
+        update_secs=0.1,
+        policy_secs=0.1,
+        value_secs=0.02,
         policy_state={},
     )
 
@@ -268,6 +272,17 @@ def test_resume_drops_a_partial_last_row(disk: Path) -> None:
     lines = (disk / "run" / "events.jsonl").read_text().splitlines()
     # Epoch 2's control event goes with its row: last.pt, from before epoch 2, does not hold that change.
     assert [json.loads(line)["message"] for line in lines] == ["epoch 0", "epoch 1"]
+
+
+def test_resume_keeps_the_rows_of_a_timing_csv_from_before_its_phase_columns(tmp_path: Path) -> None:
+    files = RunFiles.create(tmp_path / "run", config(), {})
+    older = "Epoch,Time,EpochSecs,StepsPerSecond\n0,0.3,0.3,1300.0\n1,0.6,0.3,1290.0\n"
+    (tmp_path / "run" / "timing.csv").write_text(older)
+    files.truncate_to(2)
+    files.append_epoch(record(2))
+    rows = (tmp_path / "run" / "timing.csv").read_text().splitlines()
+    assert rows[0] == ",".join(TIMING_COLUMNS)
+    assert rows[1:3] == ["0,0.3,0.3,1300.0", "1,0.6,0.3,1290.0"] and rows[3].startswith("2,")
 
 
 # ---- a real tiny training ----------------------------------------------------------------------

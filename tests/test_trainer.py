@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import csv
 import math
 import multiprocessing
 import os
@@ -115,7 +116,13 @@ def test_run_folder_files_and_weights_only_checkpoints(tmp_path: Path, recorder)
     rows = (run / "progress.csv").read_text().splitlines()
     assert rows[0].startswith("Epoch,AverageEpRet,StdEpRet,MaxEpRet,MinEpRet,EpLen")
     assert [row.split(",")[0] for row in rows[1:]] == ["0", "1"]
-    assert len((run / "timing.csv").read_text().splitlines()) == 3
+    timing = list(csv.DictReader((run / "timing.csv").open()))
+    assert len(timing) == 2
+    for row in timing:  # roll-out and update are parts of the epoch, policy and value fit of the update
+        seconds = {name: float(value) for name, value in row.items() if name.endswith("Secs")}
+        assert all(value > 0 for value in seconds.values())
+        assert seconds["RolloutSecs"] + seconds["UpdateSecs"] <= seconds["EpochSecs"]
+        assert max(seconds["PolicySecs"], seconds["ValueSecs"]) <= seconds["UpdateSecs"]
     assert sorted(path.name for path in (run / "checkpoints").iterdir()) == [
         "epoch_00001.pt",
         "epoch_00002.pt",

@@ -7,13 +7,20 @@ tyro, so the commands (:mod:`ppg_viz.commands`) load only when ``main`` runs.
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Sequence
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from .commands import main as run_command
 
-    return run_command(argv)
+    code = run_command(argv)
+    if argv is None:  # the program itself, which exits now
+        # The interpreter's collections at exit traverse every object torch and its compiler
+        # stack made: 1.2-1.4 s here, after the run is saved and its servers stopped. Frozen,
+        # they are skipped (0.2 s); the command has closed its files, and atexit still runs.
+        gc.freeze()
+    return code
 
 
 if __name__ == "__main__":

@@ -114,7 +114,8 @@ def announce_viewer(viewer: RerunWebViewer, serve: ServeOptions, ports: RerunPor
 
 
 def say_lost(trainer: Trainer, kind: EventKind, message: str) -> None:
-    """A part of the live view died under a run that goes on: one line, and an event."""
+    """A part of the live view died under a run that goes on, or missed the run's end: one
+    line, and an event."""
     print(f"ppg-viz: {message}", file=sys.stderr, flush=True)
     trainer.note(kind, message)
 
@@ -223,6 +224,7 @@ class TrainCommand:
             live.say = trainer.note
         if renderer is not None:
             renderer.on_lost = lambda message: say_lost(trainer, "robot_view_lost", message)
+            renderer.on_cut = lambda message: say_lost(trainer, "robot_clip_cut", message)
         if room is not None:
             print(f"control room: {room.url}", flush=True)
         try:

@@ -12,6 +12,10 @@ The process runs at the lowest CPU priority, so on a busy machine it only uses t
 trainer leaves idle, and a clip still in progress makes the next request be skipped rather
 than queued: rendering never stalls training. A render process that dies (killed, or its
 renderer crashed) is reported once, through ``on_lost``; training goes on without clips.
+At the run's end a clip still rendering gets ``end_wait_secs`` to finish (a 100-frame clip
+takes about 2.5 s on an idle core), then the process is stopped: the frames made so far stay
+in run.rrd, and ``on_cut`` says what the last clip lacks. Nobody waits for a picture longer
+than for the run to save itself.
 """
 
 from __future__ import annotations
@@ -151,10 +155,14 @@ class RobotRenderer(BaseObserver):
         height: int = 180,
         pose_sinks: Sequence[PoseSink] = (),
         on_lost: Callable[[str], None] | None = None,
+        end_wait_secs: float = 3.0,
     ) -> None:
         self.sink = sink
         self.on_lost = on_lost
         """Told once, with a sentence saying what happened, when the render process dies."""
+        self.on_cut: Callable[[str], None] | None = None
+        """Told, with a sentence, when the run ended before its last clip was rendered whole."""
+        self.end_wait_secs = end_wait_secs
         self.lost = False
         self._lost_lock = threading.Lock()
         self.pose_sinks = list(pose_sinks)
@@ -165,6 +173,8 @@ class RobotRenderer(BaseObserver):
         self.clips_requested = 0
         self.clips_skipped = 0
         self.frames_logged = 0
+        self._clip: tuple[int, int] | None = None
+        """(epoch, frames received) of the clip asked for last."""
         self._busy = threading.Event()
         self._process: mp.process.BaseProcess | None = None
         self._requests: mp.Queue | None = None
@@ -173,7 +183,8 @@ class RobotRenderer(BaseObserver):
 
     def on_run_start(self, info: RunInfo) -> None:
         context = mp.get_context("spawn")
-        self._requests, self._frames = context.Queue(maxsize=1), context.Queue(maxsize=4 * self.frames)
+        # Room for one request and the end (None): a clip is asked for only when none is in progress.
+        self._requests, self._frames = context.Queue(maxsize=2), context.Queue(maxsize=4 * self.frames)
         # At exit, never wait to flush a queue the render process may no longer read (a killed
         # renderer would otherwise keep the trainer from exiting).
         self._requests.cancel_join_thread()
@@ -230,6 +241,7 @@ class RobotRenderer(BaseObserver):
                 continue
             self.sink(epoch, frame, png, update, env_steps)
             self.frames_logged += 1
+            self._clip = (epoch, frame + 1)
 
     def _report_lost(self, process: mp.process.BaseProcess) -> None:
         from ppg_core.vector_env import exit_description
@@ -252,6 +264,7 @@ class RobotRenderer(BaseObserver):
             self.clips_skipped += 1  # the last clip is still rendering: skip, never queue
             return
         self._busy.set()
+        self._clip = (record.epoch, 0)
         self.clips_requested += 1
         states = record.simulator_states
         if states is not None:
@@ -271,15 +284,24 @@ class RobotRenderer(BaseObserver):
         if self._requests is not None:
             with contextlib.suppress(Exception):
                 self._requests.put(None, timeout=1)
+        cut = False
         if self._process is not None:
-            self._process.join(timeout=10)
+            self._process.join(timeout=self.end_wait_secs)
             if self._process.is_alive():
+                cut = self._busy.is_set()  # else it was only slow to exit
                 self._process.kill()
+                self._process.join(timeout=5)
             elif self._process.exitcode != 0:  # it died before it was told to stop: in the last epoch
                 self._report_lost(self._process)
         if self._frames is not None:
             with contextlib.suppress(Exception):
                 self._frames.put(None, timeout=1)
         if self._reader is not None:
-            self._reader.join(timeout=5)
+            self._reader.join(timeout=5)  # takes the frames already sent
         self._process = None
+        if cut and self._clip is not None and self.on_cut is not None:
+            epoch, received = self._clip
+            self.on_cut(
+                f"the robot clip of epoch {epoch} was cut at the run's end: {received} of its {self.frames} "
+                f"frames were rendered within {self.end_wait_secs:g} s (run.rrd keeps them)"
+            )

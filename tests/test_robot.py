@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import time
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from PIL import Image
 
 from ppg_core.config import TrainConfig
 from ppg_core.envs import make_env
+from ppg_core.records import BaseObserver
 from ppg_core.sim import probe_for
 from ppg_core.trainer import Trainer
 from ppg_viz.robot import RobotRenderer
@@ -90,3 +92,31 @@ def test_the_renderer_replays_recorded_states_and_hands_out_body_poses(tmp_path,
     _, poses, shapes = clips[0]
     assert poses.shape[0] == 25 and poses.shape[2] == 7 and shapes > 0
     assert np.abs(np.diff(poses[:, 0, :3], axis=0)).max() > 0, "the torso moves during the clip"
+
+
+def test_the_run_end_waits_a_bounded_time_for_the_last_clip_and_says_it_was_cut(tmp_path) -> None:
+    frames: list[int] = []
+    cut: list[str] = []
+    renderer = RobotRenderer(lambda epoch, frame, png, update, steps: frames.append(frame), every_epochs=1,
+                             frames=100, width=80, height=60, end_wait_secs=0.5)  # fmt: skip
+    renderer.on_cut = cut.append
+    config = TrainConfig(env="HopperBulletEnv-v0", epochs=1, steps_per_epoch=120, num_envs=1, max_iterations=2,
+                         value_iterations=2, robot_every=1, robot_frames=100)  # fmt: skip
+    ended: list[float] = []
+    # Observers are told in order: the clock before the renderer and the one after it.
+    Trainer(config, run_dir=tmp_path / "run", observers=[Clock(ended), renderer, Clock(ended)]).run()
+    # The process needs seconds to start and 100 frames take 2.5 s more: half a second is not
+    # enough, so the clip is cut, and the renderer lets the run go soon after its bound.
+    assert ended[1] - ended[0] < 2.5, f"the renderer held the run's end {ended[1] - ended[0]:.1f} s"
+    assert len(cut) == 1 and f"was cut at the run's end: {len(frames)} of its 100 frames" in cut[0], cut
+    assert len(frames) < 100
+
+
+class Clock(BaseObserver):
+    """Notes when the run's end reaches it."""
+
+    def __init__(self, times: list[float]) -> None:
+        self.times = times
+
+    def on_run_end(self) -> None:
+        self.times.append(time.perf_counter())

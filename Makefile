@@ -44,10 +44,8 @@ $(RUN)/run.rrd: | setup
 	$(BIN)/ppg-viz train --env HopperBulletEnv-v0 --total-steps 1000000 --no-viewer --no-control-room --no-open --out $(RUN) || { rm -f $@; exit 1; }
 
 bench: setup chromium $(RUN)/run.rrd
-	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 5 --torch-threads 1
-	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 5 --torch-threads 2
-	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 5 --torch-threads 1
-	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 5 --torch-threads 2
+	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 4
+	$(BIN)/python bench/startup.py --env AntBulletEnv-v0 --runs 3
 	$(BIN)/python bench/grid_overhead.py --env HopperBulletEnv-v0 --epochs 5 --repeats 3
 	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 10 --rounds 2
 	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 6 --rounds 2 --robot-every 2

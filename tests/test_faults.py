@@ -7,7 +7,6 @@ What a rerun server holds is read back by a real client of it, ``rerun --save FI
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
@@ -239,6 +238,26 @@ def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_
     assert_complete(run_dir, epochs)
 
 
+def test_a_rerun_server_ends_with_the_process_that_started_it_even_when_that_is_sigkilled(tmp_path: Path) -> None:
+    grpc, web = (int(port) for port in port_flags("--port", "--web-port")[1::2])
+    starter = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from ppg_viz.rerun.viewer import RerunWebViewer; "
+         f"viewer = RerunWebViewer.start(grpc_port={grpc}, web_port={web}); print(viewer.process.pid, flush=True); "
+         "time.sleep(600)"],
+        stdout=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    assert starter.stdout is not None
+    group = int(starter.stdout.readline())
+    in_group = lambda: subprocess.run(["pgrep", "-g", str(group)], capture_output=True, text=True).stdout.split()  # noqa: E731
+    assert len(in_group()) >= 2, "the guard and the server under it"
+    os.killpg(starter.pid, signal.SIGKILL)  # the starter's own group only: the server has a session of its own
+    starter.wait()
+    deadline = time.monotonic() + 20
+    while in_group() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not in_group(), f"the server outlived its starter: {in_group()}"
+
+
 @pytest.mark.slow
 def test_a_trainer_stalled_45_s_re_connects_its_live_stream_by_itself_and_says_so_once(tmp_path: Path) -> None:
     run_dir, epochs = tmp_path / "run", 12
@@ -404,12 +423,6 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
             browser.close()
     finally:
         os.kill(process.pid, signal.SIGCONT)
-        os.killpg(process.pid, signal.SIGKILL)
-        # A rerun server the trainer restarted (loaded with this run's files) is in a session of
-        # its own and outlives a SIGKILLed trainer: stop it here.
-        for entry in Path("/proc").iterdir():
-            with contextlib.suppress(OSError, ValueError):
-                if entry.name.isdigit() and str(tmp_path) in command_line(int(entry.name)):
-                    os.killpg(int(entry.name), signal.SIGKILL)
+        os.killpg(process.pid, signal.SIGKILL)  # its rerun servers end with it (their guard sees its pipe close)
     for name, seen in (("before", before), ("after the stall", after), ("opened after it", opened_after)):
         assert all(seen[class_id] >= 20 for class_id in quadrants), f"{name}: pixels per class colour {seen}"

@@ -44,6 +44,21 @@ def rerun_executable() -> str:
     return found
 
 
+_GUARD = """
+exec 3<&0 </dev/null
+"$@" &
+server=$!
+{ read -r _ <&3; kill -TERM 0; } &
+guard=$!
+wait "$server"
+code=$?
+kill "$guard" 2>/dev/null
+exit "$code"
+"""
+"""The leader of a server's process group: runs the server, and stops the whole group when its
+stdin (a pipe only the starting process holds) reaches its end; exits with the server's code."""
+
+
 def _group_alive(group: int, leader: subprocess.Popen[bytes]) -> bool:
     leader.poll()  # reap the leader so that it does not linger as a zombie
     try:
@@ -111,7 +126,12 @@ class RerunWebViewer:
         ]
         # Its log goes to a file, never a pipe nobody reads (a full pipe would stall it).
         log = tempfile.TemporaryFile()  # noqa: SIM115  (owned by the viewer, closed in stop())
-        process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True)
+        # The server's process group is led by a shell that ends the group when this process
+        # ends, however it ends (SIGKILL too): the kernel closes the pipe on the shell's stdin.
+        process = subprocess.Popen(
+            ["sh", "-c", _GUARD, "ppg-viz-rerun-guard", *command],
+            stdin=subprocess.PIPE, stdout=log, stderr=log, start_new_session=True,
+        )  # fmt: skip
         viewer = cls(host, grpc_port, web_port, process, list(files or []), log, memory_limit)
         viewer._wait_until_listening(startup_timeout_secs)
         return viewer
@@ -146,6 +166,8 @@ class RerunWebViewer:
                 os.killpg(group, signal.SIGKILL)
             while _group_alive(group, self.process):
                 time.sleep(0.05)
+        if self.process.stdin is not None:
+            self.process.stdin.close()
         if self.log is not None:
             self.log.close()
             self.log = None

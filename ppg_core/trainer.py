@@ -103,12 +103,6 @@ class Trainer:
         self.total_epochs = config.total_epochs(DEFAULT_TOTAL_STEPS[env_family(config.env)])
         spaces = env_spaces(config.env)
         self.obs_dim, self.act_dim = spaces.obs_dim, spaces.act_dim
-
-        torch.manual_seed(config.seed)
-        self.policy = build_policy(config.policy_spec, self.obs_dim, self.act_dim)
-        self.value = ValueFunction(self.obs_dim, config.hidden_sizes, config.activation)
-        self.policy_optimizer = adam(self.policy.parameters(), lr=config.pi_lr)
-        self.value_optimizer = adam(self.value.parameters(), lr=config.vf_lr)
         self.settings = config.settings
         self.epoch = 0
         self.update = 0
@@ -117,13 +111,27 @@ class Trainer:
         self.env_position: EnvPosition | None = None
 
         run_dir = Path(run_dir)
-        if resume:
-            self.files = RunFiles(run_dir)
-            self._restore()
-            self.files.truncate_to(self.epoch)
-            self.files.write_config(config, self.versions)
-        else:
+        self._starting_envs: VectorEnv | None = None
+        if not resume:
             self.files = RunFiles.create(run_dir, config, self.versions)
+            # The env workers make their envs while this process builds its networks: the
+            # first Adam alone takes 2 s (it imports torch._dynamo), as long as the workers.
+            self._starting_envs = self._new_envs(wait=False)
+        try:
+            torch.manual_seed(config.seed)
+            self.policy = build_policy(config.policy_spec, self.obs_dim, self.act_dim)
+            self.value = ValueFunction(self.obs_dim, config.hidden_sizes, config.activation)
+            self.policy_optimizer = adam(self.policy.parameters(), lr=config.pi_lr)
+            self.value_optimizer = adam(self.value.parameters(), lr=config.vf_lr)
+            if resume:
+                self.files = RunFiles(run_dir)
+                self._restore()
+                self.files.truncate_to(self.epoch)
+                self.files.write_config(config, self.versions)
+        except BaseException:
+            if self._starting_envs is not None:
+                self._starting_envs.close()
+            raise
         self.resumed = resume
         self.control.attach(self.settings)
         self._notes: queue.SimpleQueue[tuple[EventKind, str]] = queue.SimpleQueue()
@@ -248,11 +256,8 @@ class Trainer:
         position = self.env_position
         where = f"resumed at epoch {self.epoch} ({self.env_steps} env steps) from checkpoints/last.pt"
         if position is None:
-            # Env seeds depend on the epoch the envs start at, so even a restart is reproducible.
-            seeds = np.random.SeedSequence([config.seed, self.epoch]).generate_state(config.num_envs).tolist()
-            envs = VectorEnv(
-                config.env, config.max_episode_steps, [int(seed) for seed in seeds], workers=config.workers
-            )
+            envs, self._starting_envs = self._starting_envs or self._new_envs(wait=False), None
+            envs.wait_until_ready()
             if self.resumed:
                 self._event("resume", where)
                 self._event(
@@ -281,6 +286,15 @@ class Trainer:
             config.num_envs, self.episodes_started, position.episode_returns, position.episode_lengths
         )
         return envs, tracker
+
+    def _new_envs(self, *, wait: bool) -> VectorEnv:
+        """New envs (no episode in flight to bring back), started at :attr:`epoch`."""
+        config = self.config
+        # Env seeds depend on the epoch the envs start at, so even a restart is reproducible.
+        seeds = np.random.SeedSequence([config.seed, self.epoch]).generate_state(config.num_envs).tolist()
+        return VectorEnv(
+            config.env, config.max_episode_steps, [int(seed) for seed in seeds], workers=config.workers, wait=wait
+        )
 
     def kept(self) -> str:
         """What the run folder keeps for ``--resume``, said in words (for a stop's message).

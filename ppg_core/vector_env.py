@@ -311,6 +311,9 @@ class VectorEnv:
     env is brought back to where that one stood; :attr:`first_observations` is then where
     they came back to, and :attr:`not_restored` lists the envs whose observation differs
     from the one saved in their replay (an env whose dynamics are not deterministic).
+
+    With ``wait=False`` it only starts the workers and returns: call :meth:`wait_until_ready`
+    before using it.
     """
 
     def __init__(
@@ -321,6 +324,7 @@ class VectorEnv:
         *,
         workers: int,
         replays: list[EnvReplay] | None = None,
+        wait: bool = True,
     ) -> None:
         if replays is not None and len(replays) != len(seeds):
             raise ValueError(f"{len(replays)} env replays for {len(seeds)} envs")
@@ -333,6 +337,7 @@ class VectorEnv:
         self._local_pending = np.empty(0)
         self._ready: list[int] = []
         self._selector: selectors.BaseSelector | None = None
+        self._replays: list[EnvReplay] | None = None
         self.not_restored: list[int] = []
         if self.num_envs == 1 or workers <= 1:
             self._local = _EnvGroup(env_id, max_episode_steps, seeds, replays)
@@ -364,14 +369,32 @@ class VectorEnv:
                         child.close()
                     self._processes.append(process)
                     self._slices.append(slice(int(start), int(stop)))
-            firsts = [self._receive(connection, np.ndarray) for connection in self._connections]
         except BaseException:
             # No caller gets a vector to close, and a process that outlives this one (a reused
             # Ray worker trains run after run) would keep the workers already started.
             self._end_workers()
             raise
+        self._replays = replays
+        if wait:
+            self.wait_until_ready()
+
+    def wait_until_ready(self) -> None:
+        """Wait until every worker has made its envs (:attr:`first_observations` is then set).
+
+        A vector made with ``wait=False`` has only started its workers: they make their envs
+        while the caller does other work (the trainer builds its networks meanwhile), and this
+        must be called before anything else. Raises :class:`EnvWorkerDied` for a worker that
+        died starting; the workers are ended then.
+        """
+        if self._selector is not None or self._local is not None:
+            return
+        try:
+            firsts = [self._receive(connection, np.ndarray) for connection in self._connections]
+        except BaseException:
+            self._end_workers()
+            raise
         self.first_observations = np.concatenate(firsts)
-        self._check_restored(replays)
+        self._check_restored(self._replays)
         # Registered once: multiprocessing's wait() builds and fills a selector on every call.
         self._selector = selectors.DefaultSelector()
         for index, connection in enumerate(self._connections):

@@ -211,6 +211,7 @@ class Trainer:
         status: RunStatus = "finished"
         reason = ""
         started = time.perf_counter()
+        value_fitter = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="value-fit")
         try:
             envs, tracker = self._start_envs()  # in here: a worker that dies starting is said like any other
             observations = envs.first_observations
@@ -220,7 +221,7 @@ class Trainer:
                 if self.control.stop_requested:
                     status, reason = "stopped", "stop requested"
                     break
-                observations = self._run_epoch(envs, observations, tracker, started)
+                observations = self._run_epoch(envs, observations, tracker, started, value_fitter)
                 if self.control.stop_requested:
                     status, reason = "stopped", "stop requested"
                     break
@@ -237,6 +238,7 @@ class Trainer:
             # The folder cannot be written, so no event (events.jsonl is in it): the reason is the line.
             status, reason = "run_folder", str(error)
         finally:
+            value_fitter.shutdown()
             if envs is not None:
                 envs.close()
             self._tell("on_run_end")
@@ -321,7 +323,12 @@ class Trainer:
         self._event("control", "applied from this epoch: " + ", ".join(changes))
 
     def _run_epoch(
-        self, envs: VectorEnv, observations: np.ndarray, tracker: EpisodeTracker, started: float
+        self,
+        envs: VectorEnv,
+        observations: np.ndarray,
+        tracker: EpisodeTracker,
+        started: float,
+        value_fitter: concurrent.futures.Executor,
     ) -> np.ndarray:
         config = self.config
         epoch_started = time.perf_counter()
@@ -341,12 +348,17 @@ class Trainer:
         # it runs beside them in a thread of its own: torch lets go of the GIL in its kernels,
         # so on two cores the update takes about as long as the longer of the two. Each op
         # runs whole in the thread that calls it (one intra-op thread), so every number is
-        # the one the two would give done in turn.
-        with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="value-fit") as pool:
-            value_fit = pool.submit(self._timed_value_fit, batch)
+        # the one the two would give done in turn. One thread for the whole run: a new one
+        # each epoch would take a new malloc arena now and then, and the trainer's memory
+        # would creep up over a long run.
+        value_fit = value_fitter.submit(self._timed_value_fit, batch)
+        try:
             update = self._policy_iterations(batch)
-            policy_secs = time.perf_counter() - rollout_done
-            (value_before, value_after, value_steps), value_secs = value_fit.result()
+        except BaseException:
+            concurrent.futures.wait([value_fit])  # no epoch goes on, or ends, under a running fit
+            raise
+        policy_secs = time.perf_counter() - rollout_done
+        (value_before, value_after, value_steps), value_secs = value_fit.result()
         iterations, early, first, last = update.steps, update.early_stopped, update.first, update.last
         update_done = time.perf_counter()
 

@@ -180,7 +180,10 @@ def process_name(pid: int, root_pid: int) -> str:
     if pid == root_pid:
         return "trainer"
     if "--serve-web" in argv:
-        # The console script is Python; the native server it starts has the same arguments.
+        # A shell leads the group (it ends the server with ppg-viz, app/rerun/viewer.py); the
+        # console script is Python; the native server it starts has the same arguments.
+        if argv and Path(argv[0]).name == "sh":
+            return "rerun server (guard shell)"
         is_python = bool(argv) and "python" in Path(argv[0]).name
         return "rerun server (console script)" if is_python else "rerun server"
     if "multiprocessing.resource_tracker" in text:

@@ -348,9 +348,8 @@ class Trainer:
         # it runs beside them in a thread of its own: torch lets go of the GIL in its kernels,
         # so on two cores the update takes about as long as the longer of the two. Each op
         # runs whole in the thread that calls it (one intra-op thread), so every number is
-        # the one the two would give done in turn. One thread for the whole run: a new one
-        # each epoch would take a new malloc arena now and then, and the trainer's memory
-        # would creep up over a long run.
+        # the one the two would give done in turn. One thread for the whole run: with a new
+        # one each epoch the trainer held 40-60 MB more over a 1M-step soak (docs/benchmarks.md).
         value_fit = value_fitter.submit(self._timed_value_fit, batch)
         try:
             update = self._policy_iterations(batch)

@@ -197,8 +197,11 @@ class RunFiles:
         """One row to progress.csv and one to timing.csv, both or neither."""
         progress = self.run_dir / "progress.csv"
         size_before = self._append_whole(progress, _csv_line(progress_row(record)))
-        seconds = (record.wall_secs, record.epoch_secs, record.steps_per_second, record.rollout_secs, record.update_secs)
-        timing = [str(record.epoch), *map(_fmt, (*seconds, record.policy_secs, record.value_secs))]
+        timing = [
+            str(record.epoch),
+            *map(_fmt, (record.wall_secs, record.epoch_secs, record.steps_per_second)),
+            *map(_fmt, (record.rollout_secs, record.update_secs, record.policy_secs, record.value_secs)),
+        ]
         try:
             timing_size_before = self._append_whole(self.run_dir / "timing.csv", _csv_line(timing))
         except RunFolderError:

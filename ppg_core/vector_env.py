@@ -93,13 +93,13 @@ class VectorStep:
         values = np.frombuffer(data, dtype=np.float64, offset=offset)
         size = envs * observation.size
         shape = (envs, *observation.shape)
-        flags = values[2 * size : 2 * size + 3 * envs].reshape(3, envs)
+        rewards, terminated, truncated = values[2 * size : 2 * size + 3 * envs].reshape(3, envs)
         state = values[2 * size + 3 * envs :]
         return VectorStep(
             observations=values[:size].reshape(shape).astype(observation.dtype),
-            rewards=flags[0].copy(),
-            terminated=flags[1] != 0,
-            truncated=flags[2] != 0,
+            rewards=rewards.copy(),
+            terminated=terminated != 0,
+            truncated=truncated != 0,
             final_observations=values[size : 2 * size].reshape(shape).astype(observation.dtype),
             simulator_state=state.copy() if state.size else None,
         )
@@ -389,7 +389,7 @@ class VectorEnv:
         if self._selector is not None or self._local is not None:
             return
         try:
-            firsts = [self._receive(connection, np.ndarray) for connection in self._connections]
+            firsts = [self._receive(worker, np.ndarray) for worker in range(len(self._connections))]
         except BaseException:
             self._end_workers()
             raise
@@ -429,20 +429,19 @@ class VectorEnv:
                 if not np.array_equal(self.first_observations[index], replay.observation)
             ]
 
-    def _receive(self, connection: Connection, kind: type[_Payload]) -> _Payload:
-        """A worker's answer: ``kind`` is what the command sent to it gives (the first
+    def _receive(self, worker: int, kind: type[_Payload]) -> _Payload:
+        """Worker ``worker``'s answer: ``kind`` is what the command sent to it gives (the first
         observations after starting, a :class:`VectorStep` after a step)."""
         try:
-            data = connection.recv_bytes()
+            data = self._connections[worker].recv_bytes()
         except (EOFError, ConnectionResetError) as error:
-            raise self._died(self._connections.index(connection)) from error
+            raise self._died(worker) from error
         if data[: len(_STEPPED)] == _STEPPED and kind is VectorStep:
-            part = self._slices[self._connections.index(connection)]
+            part = self._slices[worker]
             step = VectorStep.unpacked(data, len(_STEPPED), part.stop - part.start, self.first_observations[0])
             return step  # type: ignore[return-value]
         status, payload = ForkingPickler.loads(data)
         if status == "error":
-            worker = self._connections.index(connection)
             raise EnvWorkerDied(worker, f"env worker {worker} ({self.env_id}) failed: {payload}")
         if not isinstance(payload, kind):
             raise RuntimeError(f"an env worker answered with a {type(payload).__name__}, not a {kind.__name__}")
@@ -475,7 +474,7 @@ class VectorEnv:
                 connection.send(("replays", None))
             except (BrokenPipeError, ConnectionResetError) as error:
                 raise self._died(worker) from error
-            replays += self._receive(connection, list)
+            replays += self._receive(worker, list)
         return replays
 
     def send(self, group: int, actions: np.ndarray) -> None:
@@ -515,7 +514,7 @@ class VectorEnv:
         if not self._ready:
             self._ready = [key.data for key, _ in self._selector.select()]
         group = self._ready.pop()
-        return group, self._receive(self._connections[group], VectorStep)
+        return group, self._receive(group, VectorStep)
 
     def step(self, actions: np.ndarray) -> VectorStep:
         """Step every env with its row of ``actions [E, act_dim]`` and wait for all."""

@@ -22,7 +22,7 @@ from ppg_core.config import TrainConfig
 from ppg_core.plane import PointClass, classify_points
 from ppg_core.records import QueuedObserver
 from ppg_core.trainer import Trainer
-from ppg_core.vector_env import EnvWorkerDied, VectorEnv
+from ppg_core.vector_env import EnvWorkerDied, VectorEnv, VectorStep
 
 from .conftest import Recorder
 
@@ -283,3 +283,37 @@ def test_an_observer_that_raises_is_said_once_and_the_run_goes_on(
         "observer Broken failed in on_iteration (ValueError: a plotting bug); training goes on without it there",
     ], "one line per method, however often it raised"
     assert all(record.exc_info is None for record in caplog.records), "no traceback"
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_step_packed_for_the_pipe_comes_back_bit_for_bit(dtype) -> None:
+    """The wire format holds float32, float64 and bool values exactly: NaN and inf too (the
+    roll-out's finite check must still see them), and the simulator state when there is one."""
+    rng = np.random.default_rng(5)
+    observations = rng.standard_normal((2, 3)).astype(dtype)
+    observations[0, 1], observations[1, 2] = np.nan, -np.inf
+    for state in (None, rng.standard_normal(7)):
+        step = VectorStep(observations, np.array([0.1, -2.5]), np.array([True, False]), np.array([False, True]),
+                          observations[::-1].copy(), state)  # fmt: skip
+        back = VectorStep.unpacked(b"12345678" + step.packed(), 8, 2, observations[0])
+        for name in ("observations", "rewards", "terminated", "truncated", "final_observations"):
+            sent, got = getattr(step, name), getattr(back, name)
+            assert got.dtype == sent.dtype and got.tobytes() == sent.tobytes(), name
+        assert (back.simulator_state is None) == (state is None)
+        if state is not None:
+            assert back.simulator_state.tobytes() == state.tobytes()
+
+
+def test_envs_in_workers_step_exactly_as_in_process() -> None:
+    """Hopper-v5 (MuJoCo: float64 observations) over the pipe and in-process, same actions."""
+    seeds = [11, 12, 13, 14]
+    actions = np.random.default_rng(6).uniform(-1, 1, (60, 4, 3)).astype(np.float32)
+    steps = []
+    for workers in (1, 2):
+        with VectorEnv("Hopper-v5", 1000, seeds, workers=workers) as envs:
+            steps.append([envs.step(row) for row in actions])
+            first = envs.first_observations
+        assert first.dtype == np.float64
+    for local, piped in zip(*steps, strict=True):
+        for name in ("observations", "rewards", "terminated", "truncated", "final_observations"):
+            assert getattr(piped, name).tobytes() == getattr(local, name).tobytes(), name

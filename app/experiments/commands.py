@@ -7,18 +7,21 @@ interrupted (resumable). Bad input is checked in full before anything is written
 
 from __future__ import annotations
 
+import contextlib
 import shlex
 import signal
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 import tyro
 
 from ppg_core.config import ConfigError, TrainConfig, usable_cores
 
 from ..exit_codes import EXIT_BAD_INPUT, EXIT_FAILED_RUNS, EXIT_INTERRUPTED
+from ..serving import ServeError, ServeOptions, announce, interruptible, loopback_warning, wait_served
 from .manifest import (
     GridInputError,
     GridSpec,
@@ -28,6 +31,9 @@ from .manifest import (
     parse_seeds,
     shared_train_fields,
 )
+
+if TYPE_CHECKING:
+    from ..rerun.live import LiveView
 
 BULLET_ENVS = ("AntBulletEnv-v0", "HalfCheetahBulletEnv-v0", "HopperBulletEnv-v0", "Walker2DBulletEnv-v0")
 
@@ -66,6 +72,14 @@ class GridCommand:
     address: str | None = None
     """HOST:PORT of a running Ray cluster's head to join (default: a local Ray on this machine). The grid checks
     first that every node sees --out (a probe file written and read back by a task on each node)."""
+    viewer: bool = True
+    """Serve one live rerun view of the whole grid while it runs (every run's return, entropy and KL, coloured by
+    algo, and each run's latest plane; --no-viewer not to). GRID_DIR/grid.rrd holds the same view either way."""
+    serve: tyro.conf.OmitArgPrefixes[ServeOptions] = field(default_factory=ServeOptions)
+    port: int = 9876
+    """The live view's rerun gRPC port (the next free one above it if taken)."""
+    web_port: int = 9090
+    """The live view's web page port (the next free one above it if taken)."""
     train: tyro.conf.OmitArgPrefixes[RunFlags] = field(default_factory=RunFlags)
 
     def run(self) -> int:
@@ -130,9 +144,13 @@ def _raise_keyboard_interrupt(signum: int, frame: FrameType | None) -> None:
 
 def grid(command: GridCommand) -> int:
     """``ppg-viz grid``: see :class:`GridCommand` and :mod:`ppg_viz.experiments.grid`."""
+    from ..rerun.live import quiet_rerun_logs
+
+    quiet_rerun_logs()  # before rerun's bindings load (grid_live loads them): they read RUST_LOG once
     import ray
 
     from .grid import ProgressPrinter, check_address, check_shared_storage, connect_ray, run_grid
+    from .grid_live import GRID_RRD, GridView
 
     try:
         spec = grid_spec(command)
@@ -142,8 +160,16 @@ def grid(command: GridCommand) -> int:
         connect_ray(command.address)
     except GridInputError as error:
         return _bad_input("grid", error)
+    live = None
+    if command.viewer:
+        try:
+            live = _start_live_view(command)
+        except ServeError as error:
+            ray.shutdown()
+            return _bad_input("grid", GridInputError(f"{error} (run the grid without it: --no-viewer)"))
     created = not command.out.exists()
     command.out.mkdir(parents=True, exist_ok=True)
+    view = None
     try:
         if command.address is not None:
             try:
@@ -168,18 +194,40 @@ def grid(command: GridCommand) -> int:
             f"grid {command.out}: {len(spec.run_keys()) - len(todo)} run(s) done, {len(todo)} to run, {cpus_per_run} CPU(s) each",
             flush=True,
         )
+        view = GridView(command.out, spec.run_keys(), live=live)
+        if live is not None:
+            moved = (live.viewer.grpc_port, live.viewer.web_port) != (command.port, command.web_port)
+            announce(
+                "live view",
+                live.viewer.url,
+                open_browser=command.serve.open,
+                moved=f"ports {command.port}/{command.web_port} were taken: using {live.viewer.grpc_port}/{live.viewer.web_port}"
+                if moved
+                else None,
+            )
         signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
         try:
-            all_done = run_grid(manifest, command.out, configs, cpus_per_run=cpus_per_run, say=ProgressPrinter())
+            all_done = run_grid(
+                manifest, command.out, configs, cpus_per_run=cpus_per_run, say=ProgressPrinter(), watcher=view
+            )
         except KeyboardInterrupt:
             print(
                 f"\ninterrupted: re-run the same command to resume (grid.json in {command.out})",
                 file=sys.stderr,
                 flush=True,
             )
+            view.close()
+            view = None
+            if live is not None:
+                live.stop()
+                live = None
             return EXIT_INTERRUPTED
     finally:
+        if view is not None:
+            view.close()
         ray.shutdown()
+        if live is not None and sys.exc_info()[0] is not None:  # ended by an error: no view to keep
+            live.stop()
     failed = [name for name, entry in manifest.runs.items() if entry.state == "failed"]
     print()
     for name in failed:
@@ -187,7 +235,33 @@ def grid(command: GridCommand) -> int:
     print(
         f"grid {command.out}: {len(spec.run_keys()) - len(failed)} done, {len(failed)} failed; next: ppg-viz eval {command.out}/runs/*/*/s*"
     )
+    print(f"the grid's view: ppg-viz replay {command.out / GRID_RRD}", flush=True)
+    if live is not None:
+        _serve_after_grid(live, command.serve)
     return EXIT_FAILED_RUNS if failed or not all_done else 0
+
+
+def _start_live_view(command: GridCommand) -> LiveView:
+    """rerun's web viewer for the grid's live view, where ``--host``, ``--port`` and ``--web-port`` say."""
+    from ..rerun.live import LiveView
+    from ..rerun.viewer import RerunWebViewer
+    from .grid_live import GRID_RRD
+
+    warning = loopback_warning(command.serve.host)
+    if warning:
+        print(warning, file=sys.stderr)
+    viewer = RerunWebViewer.start(host=command.serve.host, grpc_port=command.port, web_port=command.web_port)
+    return LiveView(viewer, command.out / GRID_RRD)
+
+
+def _serve_after_grid(live: LiveView, serve: ServeOptions) -> None:
+    """Keep the view after the grid as ``train`` does (for ``--serve-secs``, or until Ctrl-C on a terminal), then stop it."""
+    if (serve.serve_secs is not None or sys.stdin.isatty()) and live.serving():
+        wait = f"for {serve.serve_secs:.0f} s" if serve.serve_secs is not None else "until Ctrl-C"
+        print(f"grid done; the view stays at {live.viewer.url} {wait}", flush=True)
+        with contextlib.suppress(KeyboardInterrupt), interruptible():
+            wait_served(serve.serve_secs, live.serving)
+    live.stop()
 
 
 def default_cpus_per_run(cluster_cpus: int, runs_to_do: int, num_envs: int) -> int:

@@ -26,11 +26,11 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import ray
 
@@ -58,6 +58,7 @@ def train_run(config_data: dict[str, Any], token: str) -> dict[str, Any]:
     from ppg_core.trainer import Trainer
 
     from ..rerun.recorder import RerunRecorder
+    from .grid_plane import PlaneFileWriter
 
     config = TrainConfig.from_dict(config_data)
     assert config.out is not None
@@ -68,7 +69,8 @@ def train_run(config_data: dict[str, Any], token: str) -> dict[str, Any]:
     trainer = Trainer(
         config,
         run_dir=run_dir,
-        observers=[QueuedObserver(RerunRecorder(run_dir / "run.rrd"))],
+        # The plane file is what the grid's live view shows of the run (ppg_viz.experiments.grid_live).
+        observers=[QueuedObserver(RerunRecorder(run_dir / "run.rrd")), QueuedObserver(PlaneFileWriter(run_dir))],
         resume=resume,
     )
     (run_dir / TASK_MARKER).write_text(f"{token}\n{os.getpid()}\n")
@@ -215,6 +217,16 @@ def progress_line(manifest: Manifest, steps_per_second: float, remaining_steps: 
     )
 
 
+class GridWatcher(Protocol):
+    """What watches a grid from its driver (:class:`ppg_viz.experiments.grid_live.GridView`)."""
+
+    def update(self, manifest: Manifest, attempts: Mapping[str, int]) -> None:
+        """After each look at the run folders; ``attempts``: run name -> its attempt (1 or 2)."""
+
+    def event(self, key: RunKey, kind: str, line: str, *, attempt: int) -> None:
+        """A run's line of grid.log: ``kind`` done, retry (``attempt``: the next) or failed."""
+
+
 def run_grid(
     manifest: Manifest,
     grid_dir: Path,
@@ -222,21 +234,25 @@ def run_grid(
     *,
     cpus_per_run: int,
     say: Callable[[str], None],
+    watcher: GridWatcher | None = None,
 ) -> bool:
     """Run every not-yet-done run of ``configs`` on the connected Ray; True when all are done.
 
-    ``configs`` maps each run to submit to its TrainConfig (as a dict); ``say`` prints a line.
+    ``configs`` maps each run to submit to its TrainConfig (as a dict); ``say`` prints a line;
+    ``watcher`` (the live view) hears every look at the folders and every line of grid.log.
     Raises KeyboardInterrupt after cancelling every task when interrupted.
     """
     token = uuid.uuid4().hex
     task = ray.remote(train_run).options(num_cpus=cpus_per_run, max_retries=0)
     pending: dict[ray.ObjectRef, Submitted] = {}
+    attempts: dict[str, int] = {}
 
     def submit(key: RunKey, attempt: int) -> None:
         run_dir = key.run_dir(grid_dir)
         submitted = Submitted(key, run_dir, _target_steps(configs[key]), env_steps_done(run_dir), time.time(), attempt)
         pending[task.remote(configs[key], token)] = submitted
         manifest.runs[key.name].state = "queued"
+        attempts[key.name] = attempt
 
     for key in configs:
         submit(key, 1)
@@ -265,6 +281,8 @@ def run_grid(
                 log.write(f"{datetime.now():%Y-%m-%d %H:%M:%S} {line}\n")
                 log.flush()
                 say(line)
+                if watcher is not None:
+                    watcher.event(submitted.key, line.split()[0], line, attempt=attempts[submitted.key.name])
             running_steps, remaining = 0, 0
             for submitted in pending.values():
                 steps = env_steps_done(submitted.run_dir)
@@ -273,6 +291,8 @@ def run_grid(
                 running_steps += steps - submitted.steps_at_start
                 remaining += submitted.target_steps - steps
             manifest.save(grid_dir)
+            if watcher is not None:
+                watcher.update(manifest, attempts)
             rate = (done_steps + running_steps) / max(time.time() - started, 1e-9)
             say(progress_line(manifest, rate, remaining))
     except KeyboardInterrupt:

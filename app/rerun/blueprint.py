@@ -11,6 +11,14 @@ import rerun.blueprint as rrb
 from ..plane_geometry import X_EXTENT, Y_EXTENT, Y_MAGNIFICATION
 
 
+def plane_bounds() -> rrb.VisualBounds2D:
+    """What a plane view shows: the drawn axes and clip regions, a margin around them, d magnified for display."""
+    return rrb.VisualBounds2D(
+        x_range=[-X_EXTENT - 0.3, X_EXTENT + 0.3],
+        y_range=[-(Y_EXTENT + 0.05) * Y_MAGNIFICATION, (Y_EXTENT + 0.05) * Y_MAGNIFICATION],
+    )
+
+
 def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, library_run: bool = False) -> rrb.Blueprint:
     """The layout: the plane big on the left, curves and the robot on the right.
 
@@ -24,10 +32,7 @@ def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, library_ru
     """
     # The views' origin is "/" so that the flip-and-magnify transform logged at "plane" is
     # applied (rerun draws a view in its origin's own frame, ignoring a transform there).
-    bounds = rrb.VisualBounds2D(
-        x_range=[-X_EXTENT - 0.3, X_EXTENT + 0.3],
-        y_range=[-(Y_EXTENT + 0.05) * Y_MAGNIFICATION, (Y_EXTENT + 0.05) * Y_MAGNIFICATION],
-    )
+    bounds = plane_bounds()
     snapshot = rrb.Spatial2DView(
         origin="/",
         contents="/plane/**",

@@ -35,20 +35,24 @@ TICK_WIDTH = 0.06
 """Half-length of a d tick, in A-hat units."""
 
 
-def log_plane_frame(recording: rr.RecordingStream) -> None:
-    """The class names and colours, the display transform, the axes and their tick labels (static)."""
+def log_plane_frame(recording: rr.RecordingStream, *, root: str = "plane") -> None:
+    """The class names and colours, the display transform, the axes and their tick labels (static).
+
+    ``root`` is the plane's entity: ``plane`` in a run's recording, a run's own
+    ``runs/<env>/<algo>/s<seed>/plane`` in a grid's (:mod:`ppg_viz.experiments.grid_live`).
+    """
     annotation = [
         rr.ClassDescription(info=rr.AnnotationInfo(id=class_id, label=name, color=CLASS_COLOURS[class_id]))
         for class_id, name in PointClass.NAMES.items()
     ]
-    recording.log("plane", rr.AnnotationContext(annotation), static=True)
+    recording.log(root, rr.AnnotationContext(annotation), static=True)
     # Display transform: +d upward and magnified; stored values stay raw.
-    recording.log("plane", rr.Transform3D(scale=[1.0, -Y_MAGNIFICATION, 1.0]), static=True)
+    recording.log(root, rr.Transform3D(scale=[1.0, -Y_MAGNIFICATION, 1.0]), static=True)
     strips = [list(segment) for segment in axis_segments()]
     strips += [[(x, -TICK_HEIGHT), (x, TICK_HEIGHT)] for x in X_TICKS]
     strips += [[(-TICK_WIDTH, y), (TICK_WIDTH, y)] for y in Y_TICKS]
     recording.log(
-        "plane/axes/lines", rr.LineStrips2D(strips, colors=[AXIS_LINE], radii=[-0.75], draw_order=1.0), static=True
+        f"{root}/axes/lines", rr.LineStrips2D(strips, colors=[AXIS_LINE], radii=[-0.75], draw_order=1.0), static=True
     )
     labels = [x_tick_label(x) for x in X_TICKS] + [y_tick_label(y) for y in Y_TICKS] + ["A-hat", "d"]
     positions = (
@@ -57,31 +61,31 @@ def log_plane_frame(recording: rr.RecordingStream) -> None:
         + [(X_EXTENT, -4 * TICK_HEIGHT), (0.25, Y_EXTENT)]
     )
     recording.log(
-        "plane/axes/labels",
+        f"{root}/axes/labels",
         rr.Points2D(positions, labels=labels, show_labels=True, radii=[-0.5], colors=[AXIS_LINE], draw_order=1.0),
         static=True,
     )
 
 
-def log_clip(recording: rr.RecordingStream, lines: PlaneLines) -> None:
-    """A run's clip lines and shaded regions under ``lines.rule``, the other rules' lines faintly."""
+def log_clip(recording: rr.RecordingStream, lines: PlaneLines, *, root: str = "plane") -> None:
+    """A run's clip lines and shaded regions under ``lines.rule``, the other rules' lines faintly (under ``root``)."""
     upper, lower = lines.lines(lines.rule)
     segments = clip_segments(upper, lower)
     for name in ("upper", "lower"):
         if name in segments:
             recording.log(
-                f"plane/clip/{name}",
+                f"{root}/clip/{name}",
                 rr.LineStrips2D([segments[name]], colors=[CLIP_LINE], radii=[-1.25], draw_order=3.0),
             )
         else:
-            recording.log(f"plane/clip/{name}", rr.Clear(recursive=False))
+            recording.log(f"{root}/clip/{name}", rr.Clear(recursive=False))
     if segments:
         shading = [strip for box in clip_regions(upper, lower) for strip in hatch(box)]
         recording.log(
-            "plane/clip/regions", rr.LineStrips2D(shading, colors=[CLIP_REGION], radii=[-0.75], draw_order=0.5)
+            f"{root}/clip/regions", rr.LineStrips2D(shading, colors=[CLIP_REGION], radii=[-0.75], draw_order=0.5)
         )
         recording.log(
-            "plane/clip/labels",
+            f"{root}/clip/labels",
             rr.Points2D(
                 [(X_EXTENT * 0.55, (upper + Y_EXTENT) / 2), (-X_EXTENT * 0.55, (lower - Y_EXTENT) / 2)],
                 labels=["Q1 clipped: zero gradient", "Q3 clipped: zero gradient"],
@@ -92,11 +96,11 @@ def log_clip(recording: rr.RecordingStream, lines: PlaneLines) -> None:
             ),
         )
     else:
-        recording.log("plane/clip/regions", rr.Clear(recursive=False))
-        recording.log("plane/clip/labels", rr.Clear(recursive=False))
+        recording.log(f"{root}/clip/regions", rr.Clear(recursive=False))
+        recording.log(f"{root}/clip/labels", rr.Clear(recursive=False))
     for rule in reference_rules(lines.rule):
         for name, segment in clip_segments(*lines.lines(rule)).items():
             recording.log(
-                f"plane/reference/{rule.name}/{name}",
+                f"{root}/reference/{rule.name}/{name}",
                 rr.LineStrips2D([segment], colors=[REFERENCE_LINE], radii=[-0.75], draw_order=2.0),
             )

@@ -1,0 +1,234 @@
+"""The grid's live view and GRID_DIR/grid.rrd: the progress tail, the plane file, and a tiny grid on
+local Ray watched in Chromium (the browser helpers of tests/test_browser.py)."""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from ppg_viz.experiments.grid_live import ProgressTail
+
+from .conftest import free_ports
+
+ENV = "HopperBulletEnv-v0"
+HEADER = "Epoch,AverageEpRet,TotalEnvInteracts,Entropy,KL\n"
+
+
+def progress_row(epoch: int) -> str:
+    return f"{epoch},{10.0 * epoch},{200 * (epoch + 1)},{1.0 - 0.1 * epoch},{0.01 * epoch}\n"
+
+
+def epochs(rows: list) -> list[int]:
+    return [row.epoch for row in rows]
+
+
+def test_progress_tail_gives_whole_rows_once_and_in_order(tmp_path: Path) -> None:
+    """A half-written last line waits for its end; a file cut back by a resumed run (replaced, or cut
+    in place) gives only the epochs not given before."""
+    path = tmp_path / "progress.csv"
+    tail = ProgressTail(path)
+    assert tail.new_rows() == []  # not written yet
+    path.write_text(HEADER + progress_row(0) + progress_row(1) + progress_row(2)[:5])
+    rows = tail.new_rows()
+    assert epochs(rows) == [0, 1] and rows[1].values == {"return": 10.0, "entropy": 0.9, "kl": 0.01}
+    assert rows[1].env_steps == 400
+    with open(path, "a") as handle:
+        handle.write(progress_row(2)[5:] + progress_row(3))
+    assert epochs(tail.new_rows()) == [2, 3]
+    assert tail.new_rows() == []
+    # A retry resumes from the checkpoint of epoch 1: the file is replaced by a shorter one, then grows.
+    replacement = tmp_path / "progress.csv.tmp"
+    replacement.write_text(HEADER + progress_row(0) + progress_row(1))
+    os.replace(replacement, path)
+    assert tail.new_rows() == []
+    with open(path, "a") as handle:
+        handle.write(progress_row(2) + progress_row(3) + progress_row(4))
+    assert epochs(tail.new_rows()) == [4]
+    # Cut in place (a failed append cut back) and written again, longer than before.
+    os.truncate(path, len(HEADER + progress_row(0)))
+    with open(path, "a") as handle:
+        handle.write(progress_row(1) + progress_row(2) + progress_row(3) + progress_row(4) + progress_row(5))
+    assert epochs(tail.new_rows()) == [5]
+    assert tail.last_epoch == 5 and tail.last_env_steps == 1200
+
+
+def grid_rrd_contents(path: Path) -> dict[str, list[dict]]:
+    """Every entity's rows in a grid.rrd: timelines, and the scalar, point count, class ids or text of each row."""
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, list[dict]] = {}
+    for chunk in RrdReader(str(path)).stream():
+        batch = chunk.to_record_batch()
+        names = set(batch.schema.names)
+        columns = {name: batch.column(name).to_pylist() for name in names if name in ("epoch", "env_steps")}
+        for row in range(batch.num_rows):
+            entry: dict = {name: values[row] for name, values in columns.items()}
+            if "Scalars:scalars" in names:
+                value = batch.column("Scalars:scalars").to_pylist()[row]
+                if not value:
+                    continue
+                entry["value"] = value[0]
+            if "Points2D:positions" in names:
+                entry["points"] = len(batch.column("Points2D:positions").to_pylist()[row] or [])
+                if "Points2D:labels" in names:
+                    entry["label"] = (batch.column("Points2D:labels").to_pylist()[row] or [""])[0]
+                if "Points2D:class_ids" in names:
+                    entry["class_ids"] = set(batch.column("Points2D:class_ids").to_pylist()[row] or [])
+            for text in ("TextLog:text", "TextDocument:text"):
+                if text in names:
+                    entry["text"] = (batch.column(text).to_pylist()[row] or [""])[0]
+            rows.setdefault(chunk.entity_path.lstrip("/"), []).append(entry)
+    return rows
+
+
+def test_a_run_folder_becomes_curves_and_a_plane_in_grid_rrd(tmp_path: Path) -> None:
+    """A real two-epoch run with the grid task's plane writer, then the driver's view of its folder
+    (no Ray): every epoch once on both timelines, the plane classified by the run's own rule."""
+    from ppg_core.config import TrainConfig
+    from ppg_core.trainer import Trainer
+    from ppg_viz.experiments.grid_live import GridView
+    from ppg_viz.experiments.grid_plane import PLANE_FILE, PlaneFileWriter, read_plane_file
+    from ppg_viz.experiments.manifest import GridSpec, Manifest, shared_train_fields
+
+    grid_dir = tmp_path / "grid"
+    flags = TrainConfig(steps_per_epoch=200, num_envs=1, epochs=2)
+    spec = GridSpec((ENV,), ("ppg",), (1, 2), shared_train_fields(flags))
+    key, queued = spec.run_keys()
+    run_dir = key.run_dir(grid_dir)
+    config = spec.config_for(key, run_dir, resume=False, execution={"num_workers": 1, "torch_threads": 1})
+    Trainer(config, run_dir=run_dir, observers=[PlaneFileWriter(run_dir)]).run()
+    plane = read_plane_file(run_dir / PLANE_FILE)
+    assert plane is not None and (plane.epoch, plane.algo, plane.points_total) == (1, "ppg", 200)
+    assert plane.advantages.shape == plane.log_ratio.shape == (200,) and plane.iteration > 0
+    manifest = Manifest.new(spec)
+    manifest.runs[key.name].state = "done"
+    view = GridView(grid_dir, spec.run_keys())
+    view.update(manifest, {key.name: 1})
+    view.update(manifest, {key.name: 1})  # nothing new: nothing sent twice
+    view.close()
+    contents = grid_rrd_contents(grid_dir / "grid.rrd")
+    root = f"runs/{ENV}/ppg/s1"
+    for metric in ("return", "entropy", "kl"):
+        assert [(row["epoch"], row["env_steps"]) for row in contents[f"{root}/{metric}"] if "value" in row] == [
+            (0, 200),
+            (1, 400),
+        ]
+    points = [row for row in contents[f"{root}/plane/points"] if "points" in row]
+    assert len(points) == 1 and points[0]["points"] == 200 and (points[0]["epoch"], points[0]["env_steps"]) == (1, 400)
+    assert points[0]["class_ids"] == {int(c) for c in plane.class_ids()}
+    label = [row["label"] for row in contents[f"{root}/plane/label"] if "label" in row]
+    assert label == [f"ppg s1: epoch 1, iteration {plane.iteration}"]
+    assert {f"{root}/plane/clip/upper", f"{root}/plane/clip/lower"} <= set(contents)
+    assert not any(name.startswith(f"runs/{ENV}/ppg/s2/") and "value" in row for name, r in contents.items() for row in r)
+    status = contents["grid/status"][-1]["text"]
+    assert f"| {key.name} | done | 1 | 2 |" in status and f"| {queued.name} | queued | 1 | 0 |" in status
+
+
+# ---- a tiny grid on local Ray, watched in Chromium --------------------------------------------------
+
+URL = re.compile(r"live view: (http://127\.0\.0\.1:\d+/\?url=\S+)")
+
+
+def colour_pixels(image: np.ndarray, colour: tuple[int, ...], tolerance: int = 12) -> int:
+    return int((np.abs(image.astype(np.int16) - np.array(colour[:3], np.int16)).max(axis=-1) <= tolerance).sum())
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None and not os.environ.get("CI"), reason="Debian's chromium is not installed")
+@pytest.mark.xdist_group("browser")
+def test_a_tiny_grid_is_watched_live_in_chromium_and_grid_rrd_is_the_same(tmp_path: Path) -> None:
+    """ppg x seeds 1, 2 and vpg x seed 1 train; vpg seed 2's folder is taken by a file, so it fails twice.
+    The page draws every algo's curves and a plane in the class colours; grid.rrd holds every run's
+    epochs, a plane per run that trained, and says which run was retried and failed."""
+    from playwright.sync_api import sync_playwright
+
+    from ppg_core.plane import PointClass
+    from ppg_viz.experiments.commands import GridCommand, RunFlags, grid_spec
+    from ppg_viz.experiments.grid_recording import ALGO_COLOURS
+    from ppg_viz.experiments.manifest import Manifest
+    from ppg_viz.palette import CLASS_COLOURS
+
+    from .test_browser import ARTIFACTS, CHROMIUM_FLAGS, PAGE_TIMEOUT_MS, class_coloured_pixels
+    from .test_grid import PPG_VIZ, TINY
+
+    out = tmp_path / "grid"
+    out.mkdir()
+    flags = RunFlags(steps_per_epoch=200, num_envs=1, epochs=2)
+    Manifest.new(grid_spec(GridCommand(out=out, envs=(ENV,), algos=("ppg", "vpg"), seeds=("1-2",), train=flags))).save(out)
+    blocked = out / "runs" / ENV / "vpg" / "s2"
+    blocked.parent.mkdir(parents=True)
+    blocked.write_text("not a folder")
+    grpc_port, web_port = free_ports(2)
+    process = subprocess.Popen(
+        [PPG_VIZ, "grid", "--out", str(out), "--envs", ENV, "--algos", "ppg", "vpg", "--seeds", "1-2", *TINY,
+         "--epochs", "2", "--no-open", "--port", str(grpc_port), "--web-port", str(web_port), "--serve-secs", "240"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+    printed: list[str] = []
+    try:
+        assert process.stdout is not None
+        url = None
+        deadline = time.monotonic() + 120
+        while url is None and time.monotonic() < deadline:
+            line = process.stdout.readline()
+            assert line or process.poll() is None, "".join(printed)
+            printed.append(line)
+            match = URL.search(line)
+            url = match.group(1) if match else None
+        assert url is not None, "no live view address printed:\n" + "".join(printed)
+        ARTIFACTS.mkdir(exist_ok=True)
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
+            page = browser.new_page(viewport={"width": 1600, "height": 900})
+            page.set_default_timeout(PAGE_TIMEOUT_MS)
+            page.goto(url)
+            page.wait_for_selector("canvas", timeout=180_000)
+            deadline = time.monotonic() + 150  # the grid trains meanwhile: the curves and planes come as epochs end
+            while True:
+                time.sleep(2.0)
+                image = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
+                curves, planes = image[:, : int(0.58 * image.shape[1])], image[:, int(0.62 * image.shape[1]) :]
+                algos = {algo: colour_pixels(curves, ALGO_COLOURS[algo]) for algo in ("ppg", "vpg")}
+                drawn = min(algos.values()) >= 30 and class_coloured_pixels(planes) >= 100
+                if drawn or time.monotonic() > deadline:
+                    break
+            page.screenshot(path=str(ARTIFACTS / "grid_live.png"))
+            browser.close()
+        assert min(algos.values()) >= 30, f"pixels of each algo's curve colour: {algos}"
+        assert class_coloured_pixels(planes) >= 100, "the selected run's plane is not drawn in the class colours"
+        quadrants = [colour_pixels(planes, CLASS_COLOURS[c]) for c in (PointClass.Q1, PointClass.Q3)]
+        assert min(quadrants) > 0, f"Q1 and Q3 pixels in the plane: {quadrants}"
+        process.send_signal(signal.SIGTERM)  # ends --serve-secs early: the grid itself must be done by now
+        rest, _ = process.communicate(timeout=120)
+        printed.append(rest)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    text = "".join(printed)
+    assert process.returncode == 1, text  # one run failed
+    assert "3 done, 1 failed" in text and f"ppg-viz replay {out / 'grid.rrd'}" in text
+    contents = grid_rrd_contents(out / "grid.rrd")
+    for name in (f"{ENV}/ppg/s1", f"{ENV}/ppg/s2", f"{ENV}/vpg/s1"):
+        for metric in ("return", "entropy", "kl"):
+            rows = [(row["epoch"], row["env_steps"]) for row in contents[f"runs/{name}/{metric}"] if "value" in row]
+            assert rows == [(0, 200), (1, 400)], (name, metric, rows)
+        planes_logged = [row for row in contents[f"runs/{name}/plane/points"] if "points" in row]
+        assert planes_logged and planes_logged[-1]["epoch"] == 1 and planes_logged[-1]["points"] == 200
+    failed = f"{ENV}/vpg/s2"
+    assert not any("value" in row for row in contents.get(f"runs/{failed}/return", []))
+    events = [row["text"] for row in contents["grid/events"]]
+    assert any(re.match(rf"retry   {failed} \(attempt 2 of 2\) after: NotADirectoryError", e) for e in events), events
+    assert any(re.match(rf"failed  {failed} after 2 attempts: NotADirectoryError", e) for e in events), events
+    status = contents["grid/status"][-1]["text"]
+    assert re.search(rf"\| {failed} \| failed \| 2 \| 0 \| failed: NotADirectoryError", status), status
+    assert f"| {ENV}/ppg/s1 | done | 1 | 2 |" in status

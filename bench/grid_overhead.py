@@ -1,9 +1,11 @@
 """The same short run alone and inside a one-run grid, side by side in one run of this script.
 
-Alone: the grid's own task body (:func:`ppg_viz.experiments.grid.train_run`) in a fresh process,
-no Ray, with ``OMP_NUM_THREADS=1`` as Ray gives a 1-CPU task. In the grid: ``ppg-viz grid``
-with that run only, one CPU per run (the same: num_workers 1, torch_threads 1). Each pair runs
-back to back, alternating order.
+Alone: a headless run as ``ppg-viz train --no-viewer`` records it (the Trainer with run.rrd's
+recorder, no plane file) in a fresh process, no Ray, with ``OMP_NUM_THREADS=1`` as Ray gives a
+1-CPU task. In the grid: ``ppg-viz grid`` with that run only, one CPU per run (the same:
+num_workers 1, torch_threads 1), its live view on (the task writes its plane file every epoch,
+the driver tails the run folder into the rerun server and grid.rrd). Each pair runs back to
+back, alternating order.
 Printed per repeat: the run's training wall time (the last ``Time`` of its timing.csv) and the
 process's end-to-end wall time (Ray's start-up included), and the ratio grid / alone.
 Target: the run's wall time inside the grid at most 5% above the lone run's.
@@ -26,7 +28,16 @@ from pathlib import Path
 import tyro
 
 PPG_VIZ = str(Path(sys.executable).parent / "ppg-viz")
-ALONE = "import sys, json; from ppg_viz.experiments.grid import train_run; train_run(json.loads(sys.argv[1]), 'bench')"
+ALONE = """
+import json, sys
+from ppg_core.config import TrainConfig
+from ppg_core.records import QueuedObserver
+from ppg_core.trainer import Trainer
+from ppg_viz.rerun.recorder import RerunRecorder
+config = TrainConfig.from_dict(json.loads(sys.argv[1]))
+Trainer(config, run_dir=config.out, observers=[QueuedObserver(RerunRecorder(config.out / "run.rrd"))]).run()
+"""
+"""The grid task's run less what the grid adds to it (its plane file for the live view)."""
 
 
 def run_wall_secs(run_dir: Path) -> float:
@@ -54,7 +65,8 @@ def in_grid(root: Path, env: str, epochs: int, steps: int) -> tuple[float, float
     started = time.perf_counter()
     subprocess.run([PPG_VIZ, "grid", "--out", str(out), "--envs", env, "--algos", "ppg",
                     "--seeds", "1", "--epochs", str(epochs), "--steps-per-epoch", str(steps), "--num-envs", "1",
-                    "--cpus-per-run", "1"], check=True, capture_output=True)  # fmt: skip
+                    "--cpus-per-run", "1", "--no-open", "--port", "29876", "--web-port", "29090"],
+                   check=True, capture_output=True)  # fmt: skip
     return run_wall_secs(out / "runs" / env / "ppg" / "s1"), time.perf_counter() - started
 
 
@@ -72,7 +84,7 @@ class Args:
 def main() -> None:
     args = tyro.cli(Args)
     ratios = []
-    print(f"{args.env}, {args.epochs} epochs of {args.steps_per_epoch} steps, 1 CPU per run")
+    print(f"{args.env}, {args.epochs} epochs of {args.steps_per_epoch} steps, 1 CPU per run, the grid's live view on")
     print("repeat  alone run s  grid run s  ratio   alone process s  grid process s")
     for repeat in range(args.repeats):
         with tempfile.TemporaryDirectory() as folder:

@@ -169,6 +169,14 @@ def test_a_run_whose_process_dies_is_retried_once_from_its_checkpoint(tmp_path: 
     assert re.search(rf"retry   {ENV}/vpg/s1 \(attempt 2 of 2\) after: \w+", log) and f"done    {ENV}/vpg/s1" in log
     assert task_pid(run_dir) != pid and epochs_of(run_dir) == 12
     assert re.findall(r"resumed at epoch (\d+)", (run_dir / "events.jsonl").read_text())
+    # The grid's view: each epoch once and in order across the retry, which it names.
+    from .test_grid_live import grid_rrd_contents
+
+    contents = grid_rrd_contents(out / "grid.rrd")
+    for metric in ("return", "entropy", "kl"):
+        assert [row["epoch"] for row in contents[f"runs/{ENV}/vpg/s1/{metric}"] if "value" in row] == list(range(12))
+    assert any(row["text"].startswith(f"retry   {ENV}/vpg/s1 (attempt 2 of 2)") for row in contents["grid/events"])
+    assert f"| {ENV}/vpg/s1 | done | 2 | 12 | retried after: " in contents["grid/status"][-1]["text"]
 
 
 def process_table() -> dict[int, tuple[int, int]]:
@@ -304,6 +312,7 @@ def test_bad_input_is_one_line_exit_2_and_nothing_started(tmp_path: Path, capsys
     assert "malformed" in bad(tmp_path, capsys, seeds=("1-x",))
     assert "empty" in bad(tmp_path, capsys, seeds=())
     assert "no Ray head answers" in bad(tmp_path, capsys, address=f"127.0.0.1:{free_port()}")
+    assert "--web-port must be a TCP port" in bad(tmp_path, capsys, web_port=70000)
     assert not (tmp_path / "g").exists()
 
 

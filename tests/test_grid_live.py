@@ -232,3 +232,45 @@ def test_a_tiny_grid_is_watched_live_in_chromium_and_grid_rrd_is_the_same(tmp_pa
     status = contents["grid/status"][-1]["text"]
     assert re.search(rf"\| {failed} \| failed \| 2 \| 0 \| failed: NotADirectoryError", status), status
     assert f"| {ENV}/ppg/s1 | done | 1 | 2 |" in status
+
+
+def test_the_grid_view_outlives_its_rerun_server(tmp_path: Path) -> None:
+    """The live view's server is killed mid-grid: the next look restarts it on the same ports with
+    grid.rrd so far, says so in grid/events, and goes on; the file never missed a row."""
+    from ppg_core.config import TrainConfig
+    from ppg_viz.experiments.grid_live import GridView
+    from ppg_viz.experiments.manifest import GridSpec, Manifest, shared_train_fields
+    from ppg_viz.rerun.live import LiveView
+    from ppg_viz.rerun.viewer import RerunWebViewer
+
+    grid_dir = tmp_path / "grid"
+    spec = GridSpec((ENV,), ("ppo",), (1,), shared_train_fields(TrainConfig()))
+    (key,) = spec.run_keys()
+    key.run_dir(grid_dir).mkdir(parents=True)
+    progress = key.run_dir(grid_dir) / "progress.csv"
+    progress.write_text(HEADER + progress_row(0))
+    grpc_port, web_port = free_ports(2)
+    live = LiveView(RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port), grid_dir / "grid.rrd")
+    manifest = Manifest.new(spec)
+    manifest.runs[key.name].state = "running"
+    view = GridView(grid_dir, spec.run_keys(), live=live)
+    try:
+        view.update(manifest, {key.name: 1})
+        first = live.viewer.process.pid
+        os.killpg(first, signal.SIGKILL)  # the server and its guard shell, as a crash would
+        live.viewer.process.wait()
+        with open(progress, "a") as handle:
+            handle.write(progress_row(1))
+        view.update(manifest, {key.name: 1})  # the live stream's flush fails here, or at the next look
+        with open(progress, "a") as handle:
+            handle.write(progress_row(2))
+        view.update(manifest, {key.name: 1})
+        assert not view.failed and not live.lost
+        assert live.viewer.process.pid != first and live.viewer.process.poll() is None
+        assert (live.viewer.grpc_port, live.viewer.web_port) == (grpc_port, web_port)
+    finally:
+        view.close()
+        live.stop()
+    contents = grid_rrd_contents(grid_dir / "grid.rrd")
+    assert [row["epoch"] for row in contents[f"runs/{ENV}/ppo/s1/return"] if "value" in row] == [0, 1, 2]
+    assert any("[live_view_lost]" in row["text"] and "restarted it" in row["text"] for row in contents["grid/events"])

@@ -101,6 +101,11 @@ def grid_spec(command: GridCommand) -> GridSpec:
             raise GridInputError(f"--envs: {error}") from None
     if command.cpus_per_run is not None and command.cpus_per_run <= 0:
         raise GridInputError(f"--cpus-per-run must be positive, got {command.cpus_per_run}")
+    for flag, port in (("--port", command.port), ("--web-port", command.web_port)):
+        if not 0 < port < 65536:
+            raise GridInputError(f"{flag} must be a TCP port, 1 to 65535, got {port}")
+    if command.serve.serve_secs is not None and command.serve.serve_secs < 0:
+        raise GridInputError(f"--serve-secs must be >= 0, got {command.serve.serve_secs:g}")
     spec = GridSpec(tuple(command.envs), tuple(command.algos), seeds, shared_train_fields(command.train))
     for key in spec.run_keys():
         try:
@@ -169,7 +174,7 @@ def grid(command: GridCommand) -> int:
             return _bad_input("grid", GridInputError(f"{error} (run the grid without it: --no-viewer)"))
     created = not command.out.exists()
     command.out.mkdir(parents=True, exist_ok=True)
-    view = None
+    view, keep_serving = None, False
     try:
         if command.address is not None:
             try:
@@ -216,17 +221,13 @@ def grid(command: GridCommand) -> int:
                 file=sys.stderr,
                 flush=True,
             )
-            view.close()
-            view = None
-            if live is not None:
-                live.stop()
-                live = None
             return EXIT_INTERRUPTED
+        keep_serving = True
     finally:
         if view is not None:
             view.close()
         ray.shutdown()
-        if live is not None and sys.exc_info()[0] is not None:  # ended by an error: no view to keep
+        if live is not None and not keep_serving:  # interrupted, bad input or an error: no view to keep
             live.stop()
     failed = [name for name, entry in manifest.runs.items() if entry.state == "failed"]
     print()

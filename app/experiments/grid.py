@@ -11,6 +11,9 @@ submits them, watches their run folders for the progress line, and keeps the man
   ``retry`` line in grid.log; the retry resumes from the checkpoint. A second failure is recorded
   in the manifest with its error, and the report leaves the run out with a note. Ray's own retries
   are off, so every attempt is one the driver made and logged.
+- The driver also feeds the grid's live view and ``GRID_DIR/grid.rrd`` (:mod:`ppg_viz.experiments.grid_live`)
+  at every look at the run folders: it reads what the runs wrote there (progress.csv, and the
+  ``plane_latest.npz`` each task writes once per epoch), so no run sends anything over the network.
 - Ctrl-C (or SIGTERM) cancels every task: Ray raises KeyboardInterrupt inside each, the
   Trainer closes its envs and recorder, and ``last.pt`` keeps the last whole epoch, so the
   same command resumes the grid. A SIGKILL of the driver loses at most each run's epoch in flight.

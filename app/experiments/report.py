@@ -30,6 +30,7 @@ except TypeError:  # rliable 1.2 needs arch < 8, and arch 7.2 fails to import un
     get_interval_estimates = None
 
 from .figures import RUNAWAY_ALGOS, make_figures
+from .grid_plane import PLANE_FILE, read_plane_file
 from .grid_recording import write_grid_recording
 from .manifest import Manifest, RunKey
 from .paper_table import paper_cell
@@ -239,7 +240,9 @@ def write_report(grid_dir: Path, manifest: Manifest) -> Path:
     progress = {key: run.progress for key, run in kept.items()}
     runaway = spec.train.get("target_kl") is None
     figures = make_figures(out, progress, runaway=runaway)
-    write_grid_recording(out / "grid.rrd", progress)
+    # Each run's latest plane too (its task's plane_latest.npz), so the file is the grid's live view's layout.
+    planes = {key: plane for key in kept if (plane := read_plane_file(key.run_dir(grid_dir) / PLANE_FILE)) is not None}
+    write_grid_recording(out / "grid.rrd", progress, planes)
     notes = missing_notes(manifest, runs)
     if not set(RUNAWAY_ALGOS) <= set(spec.algos) or not runaway:
         notes.append(

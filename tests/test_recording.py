@@ -77,6 +77,8 @@ def test_every_required_path_and_timeline(short_run) -> None:
         assert path in found, path
     point_columns = set(found["plane/points"][0].schema.names)
     assert {"update", "epoch", "iteration", "env_steps"} <= point_columns
+    # Schema 4: d is stored once, as the position's y; r = exp(d) is the reader's (8 bytes a point less).
+    assert not {"log_ratio", "ratio"} & point_columns
     assert "frame" in set(found["robot/camera"][0].schema.names)
     config_text = str(found["run/config"][0].column("TextDocument:text").to_pylist())
     assert f"schema version: **{SCHEMA_VERSION}**" in config_text and "HopperBulletEnv-v0" in config_text
@@ -97,7 +99,6 @@ def test_snapshots_points_counts_and_classes(short_run) -> None:
         expected = classify_points(row["advantage"], row["log_ratio"], upper_line=upper, lower_line=lower)
         np.testing.assert_array_equal(row["class_id"], expected)
         np.testing.assert_allclose(row["ratio"], np.exp(row["log_ratio"]), rtol=1e-6)
-        np.testing.assert_array_equal(row["log_ratio_column"], row["log_ratio"])  # d by name, as the viewer lists it
     scalars = run.scalars
     counts = scalars[scalars["path"].str.startswith("counts/q") | (scalars["path"] == "counts/axis")]
     totals = counts.groupby("update")["value"].sum()

@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Concatenate, ParamSpec, Protocol
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 
 from ppg_core.algorithms import PPG_CLIP, ClipRule, algorithm
@@ -43,7 +42,7 @@ from .live import LIVE_FLUSH_SECS, LIVE_HANG_SECS
 from .plane import log_clip, log_plane_frame
 
 P = ParamSpec("P")
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 APPLICATION_ID = "ppg_viz"
 
 def snapshot_scalars(record: IterationRecord, rule: ClipRule) -> dict[str, float]:
@@ -399,13 +398,12 @@ class RerunRecorder(BaseObserver):
         chosen = self._subsample(batch.advantages.shape[0], limit)
         pick = (lambda array: array) if chosen is None else (lambda array: array[chosen])
         advantages = pick(batch.advantages)
-        positions, class_ids, ratios, lengths = [], [], [], []
+        positions, class_ids, lengths = [], [], []
         for record in records:
             upper, lower = self._rule.thresholds(record.settings)
             d = pick(record.log_ratio)
             positions.append(np.stack([advantages, d], axis=1))
             class_ids.append(classify_points(advantages, d, upper_line=upper, lower_line=lower).astype(np.uint16))
-            ratios.append(np.exp(d))
             lengths.append(d.shape[0])
         times = time_columns(records)
         points = rr.Points2D.columns(
@@ -413,14 +411,9 @@ class RerunRecorder(BaseObserver):
         ).partition(lengths)
         # One radius per snapshot: rerun repeats the last radius over all the points.
         radii = rr.Points2D.columns(radii=np.full(len(lengths), -1.6, np.float32))
-        # d and r by name, so that selecting a point in the viewer lists them beside A. As arrow
-        # arrays: given numpy, rerun 0.41 makes a Python list per value (1.2 s for an epoch of
-        # 80 x 4000 points, against 3 ms).
-        facts = rr.AnyValues.columns(  # type: ignore[attr-defined]
-            log_ratio=pa.array(np.concatenate([position[:, 1] for position in positions]).astype(np.float32)),
-            ratio=pa.array(np.concatenate(ratios).astype(np.float32)),
-        ).partition(lengths)
-        recording.send_columns("plane/points", indexes=times, columns=[*points, *radii, *facts])
+        # Nothing else per point and snapshot: d is the position's y and r = exp(d) (schema 4 dropped
+        # the two named copies, 8 of a point's 18 bytes; read_run gives both).
+        recording.send_columns("plane/points", indexes=times, columns=[*points, *radii])
         # The plane says which snapshot its cloud is, and how much of it is drawn.
         labels = [snapshot_label(record, shown=length, points=self._points_meaning) for record, length in zip(records, lengths, strict=True)]
         recording.send_columns(

@@ -131,19 +131,17 @@ def read_run(path: Path) -> RunLog:
                 if "Points2D:class_ids" in names
                 else [None] * batch.num_rows
             )
-            ratios = batch.column("ratio").to_pylist() if "ratio" in names else [None] * batch.num_rows
-            # d by name (schema 1 files have it only as the positions' y)
-            named_d = batch.column("log_ratio").to_pylist() if "log_ratio" in names else [None] * batch.num_rows
             for row in range(batch.num_rows):
                 xy = np.asarray(positions[row], dtype=np.float32).reshape(-1, 2)
+                # r = exp(d) from the stored d, in float32 as the recorder computed it (schema 2 and 3
+                # files also hold it by name; schema 4 keeps d once, as the position's y).
                 point_rows.append(
                     {
                         **{name: values[row] for name, values in columns.items()},
                         "advantage": xy[:, 0],
                         "log_ratio": xy[:, 1],
                         "class_id": np.asarray(class_ids[row] or [], dtype=np.uint16),
-                        "ratio": np.asarray(ratios[row] or [], dtype=np.float32),
-                        "log_ratio_column": np.asarray(named_d[row] or [], dtype=np.float32),
+                        "ratio": np.exp(xy[:, 1]),
                     }
                 )
         elif "Scalars:scalars" in names:

@@ -152,7 +152,8 @@ def wait_until(condition: Callable[[], bool], what: str, process: subprocess.Pop
 
 
 def ports_of(server: int) -> tuple[int, int]:
-    """The gRPC and web ports a ``rerun --serve-web`` process was started on."""
+    """The gRPC port a ``rerun --serve-web`` process was started on, and that of rerun's own page
+    server (ppg-viz serves the page users open from it: app/rerun/page.py)."""
     words = command_line(server).split()
     return int(words[words.index("--port") + 1]), int(words[words.index("--web-viewer-port") + 1])
 
@@ -210,9 +211,9 @@ def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_
     tmp_path: Path,
 ) -> None:
     run_dir, epochs = tmp_path / "run", 12
-    process = start_logged(
-        tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *live_ports()
-    )
+    flags = live_ports()
+    web_port = int(flags[flags.index("--web-port") + 1])
+    process = start_logged(tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *flags)
     try:
         wait_for_epochs(process, run_dir, 2)
         (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
@@ -222,7 +223,7 @@ def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_
         servers = lambda: [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]  # noqa: E731
         wait_until(lambda: len(servers()) == 1 and server not in servers(), "a restarted server alone", process, 60)
         (restarted,) = servers()
-        assert ports_of(restarted) == ports
+        assert ports_of(restarted)[0] == ports[0]
         seen = epochs_on_server(f"rerun+http://127.0.0.1:{ports[0]}/proxy", tmp_path / "client.rrd", epochs - 1)
     finally:
         stop_serving(process)
@@ -231,7 +232,8 @@ def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_
     assert "Traceback" not in stderr and "ERROR" not in stderr, stderr
     assert our_lines(tmp_path) == [
         f"ppg-viz: live view lost: the rerun server (pid {server}) killed by SIGKILL; restarted it with the run so "
-        f"far: reload http://127.0.0.1:{ports[1]}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{ports[0]}%2Fproxy"
+        f"far; an open page reloads by itself: "
+        f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{ports[0]}%2Fproxy"
     ], stderr
     assert [event["kind"] for event in events(run_dir)].count("live_view_lost") == 1
     assert seen == set(range(epochs)), "the restarted server shows the run before the kill (from run.rrd) and after"
@@ -426,3 +428,58 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
         os.killpg(process.pid, signal.SIGKILL)  # its rerun servers end with it (their guard sees its pipe close)
     for name, seen in (("before", before), ("after the stall", after), ("opened after it", opened_after)):
         assert all(seen[class_id] >= 20 for class_id in quadrants), f"{name}: pixels per class colour {seen}"
+
+
+@pytest.mark.skipif(
+    shutil.which("chromium") is None, reason="Debian's chromium is not installed (make test installs it)"
+)
+@pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/test_browser.py)
+def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(tmp_path: Path) -> None:
+    """The rerun server is killed mid-run; ppg-viz restarts it on its ports with the run so far.
+    rerun's page does not re-connect by itself: ppg-viz's page script sees the new server and
+    reloads, and the page draws the four classes in their own colours, as when first opened."""
+    from playwright.sync_api import sync_playwright
+
+    from ppg_core.plane import PointClass
+    from tests.test_browser import CHROMIUM_FLAGS, URL, class_pixels
+
+    fast = list(FAST)
+    fast[fast.index("--num-workers") + 1] = "1"
+    fast[fast.index("--steps-per-epoch") + 1] = "2000"
+    process = start_logged(tmp_path, "--epochs", "1000", "--out", str(tmp_path / "run"), *live_ports(), fast=fast)
+    stdout, stderr = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    quadrants = (PointClass.Q1, PointClass.Q2, PointClass.Q3, PointClass.Q4)
+
+    def colours(page, name: str) -> dict[int, int]:  # type: ignore[no-untyped-def]
+        from io import BytesIO
+
+        import numpy as np
+        from PIL import Image
+
+        page.wait_for_timeout(20_000)  # a few epochs drawn
+        image = np.asarray(Image.open(BytesIO(page.screenshot(path=str(tmp_path / f"{name}.png")))).convert("RGB"))
+        return {class_id: int(class_pixels(image, class_id).sum()) for class_id in quadrants}
+
+    try:
+        wait_until(lambda: URL.search(stdout.read_text()) is not None, "the live view's address", process, 90)
+        url = URL.search(stdout.read_text()).group(1)  # type: ignore[union-attr]
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
+            page = browser.new_page(viewport={"width": 1600, "height": 900})
+            page.goto(url)
+            page.wait_for_selector("canvas", timeout=180_000)
+            before = colours(page, "before")
+            page.evaluate("window.__opened_before_the_restart = true")  # a reload clears it
+            (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
+            os.killpg(server, signal.SIGKILL)
+            wait_until(lambda: "live view lost" in stderr.read_text(), "the restart", process, 60)
+            page.wait_for_function("window.__opened_before_the_restart === undefined", timeout=60_000)
+            page.wait_for_selector("canvas", timeout=180_000)
+            after = colours(page, "after_the_restart")
+            note = page.locator("#ppg-viz-note").count()
+            browser.close()
+    finally:
+        os.killpg(process.pid, signal.SIGKILL)  # its rerun servers end with it (their guard sees its pipe close)
+    for name, seen in (("before", before), ("after the restart", after)):
+        assert all(seen[class_id] >= 20 for class_id in quadrants), f"{name}: pixels per class colour {seen}"
+    assert note == 0, "the page says its server does not answer, though the restarted one does"

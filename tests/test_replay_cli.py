@@ -87,3 +87,28 @@ def test_the_stock_rerun_cli_reads_our_file(tmp_path: Path) -> None:
     rerun = str(Path(sys.executable).with_name("rerun"))
     result = subprocess.run([rerun, "rrd", "stats", str(run / "run.rrd")], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
+
+
+def test_the_page_is_rerun_s_own_with_the_reconnect_script_and_a_status() -> None:
+    """ppg-viz serves the viewer's page from rerun's own page server: every file as rerun serves
+    it, the index page with the script that reloads it when the server behind it is restarted."""
+    import json
+    import urllib.request
+
+    from ppg_viz.rerun.page import RECONNECT_SCRIPT, STATUS_PATH
+
+    grpc_port, web_port = free_ports(2)
+    with RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port) as viewer:
+        ours, theirs = f"http://127.0.0.1:{viewer.web_port}", f"http://127.0.0.1:{viewer.viewer_port}"
+        page = urllib.request.urlopen(f"{ours}/", timeout=30).read()
+        assert RECONNECT_SCRIPT.encode() in page
+        assert page.replace(RECONNECT_SCRIPT.encode(), b"") == urllib.request.urlopen(f"{theirs}/", timeout=30).read()
+        for name in ("re_viewer.js", "re_viewer_bg.wasm"):
+            assert urllib.request.urlopen(f"{ours}/{name}", timeout=60).read() == urllib.request.urlopen(
+                f"{theirs}/{name}", timeout=60
+            ).read(), name
+        status = json.loads(urllib.request.urlopen(f"{ours}{STATUS_PATH}", timeout=30).read())
+        assert status == {"server": viewer.page.server_id if viewer.page else None}
+        with RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port) as other:
+            assert other.page is not None and other.page.server_id != status["server"], "each server its own id"
+    assert port_is_free("127.0.0.1", viewer.web_port) and port_is_free("127.0.0.1", viewer.viewer_port)

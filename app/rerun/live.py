@@ -163,11 +163,12 @@ class LiveView:
             return None
         self.viewer = new
         self.recoveries += 1
-        moved = "" if (new.grpc_port, new.web_port) == (old.grpc_port, old.web_port) else " (its ports were taken)"
-        self._report(
-            "live_view_lost",
-            f"live view lost: {why}; restarted it with the run so far{moved}: reload {new.url}",
-        )
+        if (new.grpc_port, new.web_port) == (old.grpc_port, old.web_port):
+            # The page's own script sees the new server and reloads (app/rerun/page.py).
+            where = f"an open page reloads by itself: {new.url}"
+        else:
+            where = f"its ports were taken, open {new.url}"
+        self._report("live_view_lost", f"live view lost: {why}; restarted it with the run so far; {where}")
         return new.grpc_url
 
     def _give_up(self, why: str) -> None:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import IO
 
 from ..serving import ServeError, next_free_port, open_in_browser, port_is_free
+from .page import ViewerPage
 
 DEFAULT_GRPC_PORT = 9876
 DEFAULT_WEB_PORT = 9090
@@ -72,12 +73,16 @@ def _group_alive(group: int, leader: subprocess.Popen[bytes]) -> bool:
 
 @dataclass
 class RerunWebViewer:
-    """A running ``rerun --serve-web``: a gRPC server (``grpc_port``) and the web viewer page (``web_port``)."""
+    """A running ``rerun --serve-web``: a gRPC server (``grpc_port``), and the web viewer page
+    (``web_port``), served by :class:`ppg_viz.rerun.page.ViewerPage` from rerun's own page server
+    (``viewer_port``) so that an open page re-connects when this server is restarted."""
 
     host: str
     grpc_port: int
     web_port: int
     process: subprocess.Popen[bytes]
+    viewer_port: int = 0
+    page: ViewerPage | None = None
     files: list[Path] = field(default_factory=list)
     log: IO[bytes] | None = None
     memory_limit: str = SERVER_MEMORY_LIMIT
@@ -111,6 +116,12 @@ class RerunWebViewer:
         """Start on the given ports, or the next free ones above them."""
         grpc_port = next_free_port(host, grpc_port)
         web_port = next_free_port(host, web_port, avoid=(grpc_port,))
+        viewer_port = next_free_port(host, web_port + 100, avoid=(grpc_port,))
+        url_host = "127.0.0.1" if host in ("0.0.0.0", "127.0.0.1", "localhost") else host
+        try:
+            page = ViewerPage(host, web_port, url_host, viewer_port).start()
+        except OSError as error:
+            raise ViewerError(f"could not serve the viewer's page on {host}:{web_port}: {error}") from None
         command = [
             rerun_executable(),
             "--serve-web",
@@ -119,7 +130,7 @@ class RerunWebViewer:
             "--port",
             str(grpc_port),
             "--web-viewer-port",
-            str(web_port),
+            str(viewer_port),
             "--server-memory-limit",
             memory_limit,
             *[str(path) for path in files or []],
@@ -128,12 +139,20 @@ class RerunWebViewer:
         log = tempfile.TemporaryFile()  # noqa: SIM115  (owned by the viewer, closed in stop())
         # The server's process group is led by a shell that ends the group when this process
         # ends, however it ends (SIGKILL too): the kernel closes the pipe on the shell's stdin.
-        process = subprocess.Popen(
-            ["sh", "-c", _GUARD, "ppg-viz-rerun-guard", *command],
-            stdin=subprocess.PIPE, stdout=log, stderr=log, start_new_session=True,
-        )  # fmt: skip
-        viewer = cls(host, grpc_port, web_port, process, list(files or []), log, memory_limit)
-        viewer._wait_until_listening(startup_timeout_secs)
+        try:
+            process = subprocess.Popen(
+                ["sh", "-c", _GUARD, "ppg-viz-rerun-guard", *command],
+                stdin=subprocess.PIPE, stdout=log, stderr=log, start_new_session=True,
+            )  # fmt: skip
+        except OSError:
+            page.stop()
+            raise
+        viewer = cls(host, grpc_port, web_port, process, viewer_port, page, list(files or []), log, memory_limit)
+        try:
+            viewer._wait_until_listening(startup_timeout_secs)
+        except ViewerError:
+            viewer.stop()
+            raise
         return viewer
 
     def _wait_until_listening(self, timeout_secs: float) -> None:
@@ -143,7 +162,7 @@ class RerunWebViewer:
                 error = self.log_text().strip()
                 last = error.splitlines()[-1] if error else f"exit code {self.process.returncode}"
                 raise ViewerError(f"the rerun viewer did not start: {last}")
-            if not port_is_free(self.host, self.web_port) and not port_is_free(self.host, self.grpc_port):
+            if not port_is_free(self.host, self.viewer_port) and not port_is_free(self.host, self.grpc_port):
                 return
             time.sleep(0.1)
         self.stop()
@@ -155,6 +174,9 @@ class RerunWebViewer:
     def stop(self) -> None:
         """Stop the whole process group (the console script and the native viewer under it)
         and wait until every member is gone, so the ports are free when this returns."""
+        if self.page is not None:
+            self.page.stop()
+            self.page = None
         group = self.process.pid
         with contextlib.suppress(ProcessLookupError):
             os.killpg(group, signal.SIGTERM)

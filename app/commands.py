@@ -87,7 +87,12 @@ MEMORY_LIMIT = re.compile(r"\d+(\.\d+)?\s*([kMGT]i?B|B|%)")
 
 
 def start_viewer(
-    serve: ServeOptions, ports: RerunPorts, *, files: list[Path] | None = None, hint: str = ""
+    serve: ServeOptions,
+    ports: RerunPorts,
+    *,
+    files: list[Path] | None = None,
+    page_files: list[Path] | None = None,
+    hint: str = "",
 ) -> RerunWebViewer:
     """Start rerun's web viewer where the options say, saying so when it is not loopback."""
     from .rerun.viewer import RerunWebViewer
@@ -100,6 +105,7 @@ def start_viewer(
             grpc_port=ports.port,
             web_port=ports.web_port,
             files=files,
+            page_files=page_files,
             memory_limit=ports.server_memory_limit,
         )
     except ServeError as error:
@@ -291,7 +297,7 @@ class ReplayCommand:
             paths.append(readable_path(check))
         with tempfile.TemporaryDirectory(prefix="ppg-viz-replay-") as folder:
             served = [compacted_copy(path, Path(folder) / f"{index}-{path.name}") for index, path in enumerate(paths)]
-            viewer = start_viewer(self.serve, self.ports, files=served)
+            viewer = start_viewer(self.serve, self.ports, page_files=served)
             announce_viewer(viewer, self.serve, self.ports, f"replaying {len(paths)} file(s)")
             return serve_until_done([viewer], self.serve.serve_secs, alive=lambda: viewer.process.poll() is None)
 
@@ -325,6 +331,7 @@ class OpenCommand:
         except ConfigError as error:
             fail(str(error))
         from .viser.open_run import RunBrowser
+
         warn_if_public(self.serve.host)
         use_torch_threads(self.torch_threads)
         browser = RunBrowser(self.run_dir, host=self.serve.host, port=self.port)

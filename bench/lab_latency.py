@@ -340,7 +340,7 @@ def measure_replay(page: Page, options: Options) -> None:
     cdp.send("Network.enable")
     proxy_requests: set[str] = set()
     cdp.on("Network.requestWillBeSent", lambda event: proxy_requests.add(event["requestId"])
-           if "/proxy" in event["request"]["url"] or "rerun." in event["request"]["url"] else None)  # fmt: skip
+           if any(part in event["request"]["url"] for part in ("/proxy", "rerun.", "/ppg-viz/files/")) else None)  # fmt: skip
 
     def on_data(event: dict[str, Any]) -> None:
         if event["requestId"] in proxy_requests:

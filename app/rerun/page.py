@@ -20,12 +20,20 @@ import contextlib
 import http.client
 import http.server
 import json
+import os
+import shutil
 import socket
 import threading
+import urllib.parse
 import uuid
 from dataclasses import dataclass, field
+from pathlib import Path
 
 STATUS_PATH = "/ppg-viz/status"
+FILES_PATH = "/ppg-viz/files/"
+"""Where the page serves the .rrd files a replay opens: the viewer fetches them as plain files,
+which it takes in about two thirds of the time it takes the same file streamed by rerun's
+gRPC server (docs/benchmarks.md, replay load time)."""
 LOOK_EVERY_MS = 2000
 
 RECONNECT_SCRIPT = f"""
@@ -83,6 +91,8 @@ class ViewerPage:
     port: int
     viewer_host: str
     viewer_port: int
+    files: dict[str, Path] = field(default_factory=dict)
+    """File name -> path, served at :data:`FILES_PATH` + name."""
     server_id: str = field(default_factory=lambda: uuid.uuid4().hex)
     """Which server this is: a page that sees a new id reloads."""
     _http: http.server.ThreadingHTTPServer | None = None
@@ -120,6 +130,10 @@ class ViewerPage:
                 request, 200, [("Content-Type", "application/json"), ("Cache-Control", "no-store")], body, send_body
             )
             return
+        if request.path.startswith(FILES_PATH):
+            name = urllib.parse.unquote(request.path[len(FILES_PATH) :].split("?", 1)[0])
+            self._send_file(request, name, send_body)
+            return
         viewer = http.client.HTTPConnection(self.viewer_host, self.viewer_port, timeout=30)
         try:
             viewer.request(request.command, request.path)
@@ -143,6 +157,21 @@ class ViewerPage:
                 self._reply(request, 502, [("Content-Type", "text/plain")], message.encode(), send_body)
         finally:
             viewer.close()
+
+    def _send_file(self, request: http.server.BaseHTTPRequestHandler, name: str, send_body: bool) -> None:
+        path = self.files.get(name)
+        if path is None:
+            self._reply(
+                request, 404, [("Content-Type", "text/plain")], f"ppg-viz: no file {name}\n".encode(), send_body
+            )
+            return
+        with contextlib.suppress(OSError), open(path, "rb") as handle:  # OSError: the browser went away
+            request.send_response(200)
+            request.send_header("Content-Type", "application/octet-stream")
+            request.send_header("Content-Length", str(os.fstat(handle.fileno()).st_size))
+            request.end_headers()
+            if send_body:
+                shutil.copyfileobj(handle, request.wfile, 1 << 20)
 
     @staticmethod
     def _reply(
@@ -171,4 +200,4 @@ class ViewerPage:
             self._thread = None
 
 
-__all__ = ["RECONNECT_SCRIPT", "STATUS_PATH", "ViewerPage", "with_reconnect_script"]
+__all__ = ["FILES_PATH", "RECONNECT_SCRIPT", "STATUS_PATH", "ViewerPage", "with_reconnect_script"]

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import IO
 
 from ..serving import ServeError, next_free_port, open_in_browser, port_is_free
-from .page import ViewerPage
+from .page import FILES_PATH, ViewerPage
 
 DEFAULT_GRPC_PORT = 9876
 DEFAULT_WEB_PORT = 9090
@@ -83,6 +83,8 @@ class RerunWebViewer:
     process: subprocess.Popen[bytes]
     viewer_port: int = 0
     page: ViewerPage | None = None
+    page_files: list[str] = field(default_factory=list)
+    """Names of the files the page serves for the viewer to fetch (a replay), in order."""
     files: list[Path] = field(default_factory=list)
     log: IO[bytes] | None = None
     memory_limit: str = SERVER_MEMORY_LIMIT
@@ -95,8 +97,10 @@ class RerunWebViewer:
 
     @property
     def url(self) -> str:
-        """The page to open in a browser."""
-        return f"http://{self._url_host}:{self.web_port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
+        """The page to open in a browser: the viewer of the gRPC server's stream, or of the page's files."""
+        page = f"http://{self._url_host}:{self.web_port}"
+        sources = [f"{page}{FILES_PATH}{urllib.parse.quote(name)}" for name in self.page_files] or [self.grpc_url]
+        return f"{page}/?" + "&".join(f"url={urllib.parse.quote(source, safe='')}" for source in sources)
 
     @property
     def _url_host(self) -> str:
@@ -110,16 +114,23 @@ class RerunWebViewer:
         grpc_port: int = DEFAULT_GRPC_PORT,
         web_port: int = DEFAULT_WEB_PORT,
         files: list[Path] | None = None,
+        page_files: list[Path] | None = None,
         memory_limit: str = SERVER_MEMORY_LIMIT,
         startup_timeout_secs: float = 30.0,
     ) -> RerunWebViewer:
-        """Start on the given ports, or the next free ones above them."""
+        """Start on the given ports, or the next free ones above them.
+
+        ``files`` are loaded into the gRPC server (a live view's run so far: the stream goes on
+        from there); ``page_files`` are served by the page for the viewer to fetch (a replay).
+        """
         grpc_port = next_free_port(host, grpc_port)
         web_port = next_free_port(host, web_port, avoid=(grpc_port,))
         viewer_port = next_free_port(host, web_port + 100, avoid=(grpc_port,))
         url_host = "127.0.0.1" if host in ("0.0.0.0", "127.0.0.1", "localhost") else host
         try:
-            page = ViewerPage(host, web_port, url_host, viewer_port).start()
+            # By index and name (two runs' files are both run.rrd); the name keeps its .rrd, which the viewer reads.
+            served = {f"{index}/{path.name}": path for index, path in enumerate(page_files or [])}
+            page = ViewerPage(host, web_port, url_host, viewer_port, served).start()
         except OSError as error:
             raise ViewerError(f"could not serve the viewer's page on {host}:{web_port}: {error}") from None
         command = [
@@ -147,7 +158,9 @@ class RerunWebViewer:
         except OSError:
             page.stop()
             raise
-        viewer = cls(host, grpc_port, web_port, process, viewer_port, page, list(files or []), log, memory_limit)
+        viewer = cls(
+            host, grpc_port, web_port, process, viewer_port, page, list(served), list(files or []), log, memory_limit
+        )
         try:
             viewer._wait_until_listening(startup_timeout_secs)
         except ViewerError:

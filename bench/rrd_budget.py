@@ -19,7 +19,8 @@ from pathlib import Path
 import tyro
 from rerun.chunk import RrdReader
 
-TARGET_MB_PER_MILLION_STEPS = 50.0
+TARGET_MB_PER_MILLION_STEPS = 30.0
+"""Issue 17: a 1M-step run's file at most 30 MB by default (the recording spec's budget is 50)."""
 
 
 def measure(run_dir: Path) -> None:

@@ -6,15 +6,20 @@ Alternates the two set-ups (rounds x [viewer on, viewer off]), each a fresh run 
 ``--epochs`` epochs; compares env steps per second over whole epochs, skipping each run's
 first epoch (worker start-up). "On" streams to a real ``rerun --serve-web`` on loopback and
 renders a robot clip every ``--robot-every`` epochs in the render process; "off" writes
-run.rrd only, without clips. No browser is connected (a browser's own CPU use is the
-user's machine's business, and on these 2 cores it would measure Chromium, not us).
+run.rrd only, without clips. With ``--page``, a headless Chromium keeps the live view's page
+open during each "on" run (the user's set-up); without it no browser is connected, which
+measures ppg-viz's own cost: on a 2-core machine a software-rendered page takes a core of its
+own, so with ``--page`` the ratio holds the browser's CPU as much as ours.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import shutil
 import statistics
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,8 +32,29 @@ from ppg_viz.rerun.recorder import RerunRecorder
 from ppg_viz.rerun.viewer import RerunWebViewer
 from ppg_viz.robot import RobotRenderer
 
+CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
+"""As a user's browser runs it (no flag that speeds rerun's viewer up); software WebGL, no GPU here."""
 
-def run(config: TrainConfig, *, live: bool) -> float:
+
+@contextlib.contextmanager
+def page_open(url: str | None) -> Iterator[None]:
+    """A headless Chromium with ``url`` open (and drawing) while the block runs; nothing if None."""
+    if url is None:
+        yield
+        return
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
+        try:
+            browser.new_page(viewport={"width": 1600, "height": 900}).goto(url)
+            yield
+        finally:
+            browser.close()
+
+
+def run(config: TrainConfig, *, live: bool, page: bool = False) -> float:
     with tempfile.TemporaryDirectory() as folder:
         run_dir = Path(folder) / "run"
         viewer = RerunWebViewer.start(grpc_port=19876, web_port=19090) if live else None
@@ -40,7 +66,8 @@ def run(config: TrainConfig, *, live: bool) -> float:
                     RobotRenderer(recorder.log_frame, every_epochs=config.robot_every, frames=config.robot_frames)
                 )
             observers.append(QueuedObserver(recorder))
-            Trainer(config, run_dir=run_dir, observers=observers).run()
+            with page_open(viewer.url if viewer is not None and page else None):
+                Trainer(config, run_dir=run_dir, observers=observers).run()
         finally:
             if viewer:
                 viewer.stop()
@@ -59,6 +86,8 @@ class Args:
     robot_every: int = 10
     """The default of ppg-viz train."""
     robot_frames: int = 100
+    page: bool = False
+    """Keep the live view's page open in headless Chromium during the "on" runs."""
 
 
 def main() -> None:
@@ -67,14 +96,15 @@ def main() -> None:
     config = TrainConfig(env=args.env, epochs=args.epochs, robot_every=args.robot_every, robot_frames=args.robot_frames)
     on, off = [], []
     for _ in range(args.rounds):
-        on.append(run(config, live=True))
+        on.append(run(config, live=True, page=args.page))
         off.append(run(config, live=False))
     print(
         f"env {args.env}, {args.epochs} epochs per run, {args.rounds} rounds, robot clip every {args.robot_every} epochs"
     )
-    print(f"live view + robot : {statistics.fmean(on):7.0f} steps/s  (runs: {', '.join(f'{v:.0f}' for v in on)})")
-    print(f"--no-viewer       : {statistics.fmean(off):7.0f} steps/s  (runs: {', '.join(f'{v:.0f}' for v in off)})")
-    print(f"ratio             : {statistics.fmean(on) / statistics.fmean(off):.3f}")
+    on_name = "live view + robot + page" if args.page else "live view + robot"
+    print(f"{on_name:<24}: {statistics.fmean(on):7.0f} steps/s  (runs: {', '.join(f'{v:.0f}' for v in on)})")
+    print(f"{'--no-viewer':<24}: {statistics.fmean(off):7.0f} steps/s  (runs: {', '.join(f'{v:.0f}' for v in off)})")
+    print(f"{'ratio':<24}: {statistics.fmean(on) / statistics.fmean(off):.3f}")
 
 
 if __name__ == "__main__":

@@ -450,15 +450,20 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
     stdout, stderr = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
     quadrants = (PointClass.Q1, PointClass.Q2, PointClass.Q3, PointClass.Q4)
 
-    def colours(page, name: str) -> dict[int, int]:  # type: ignore[no-untyped-def]
+    def colours(page, name: str, timeout_secs: float = 90) -> dict[int, int]:  # type: ignore[no-untyped-def]
+        """Pixels of each class colour, once all four are drawn (or the time is up)."""
         from io import BytesIO
 
         import numpy as np
         from PIL import Image
 
-        page.wait_for_timeout(20_000)  # a few epochs drawn
-        image = np.asarray(Image.open(BytesIO(page.screenshot(path=str(tmp_path / f"{name}.png")))).convert("RGB"))
-        return {class_id: int(class_pixels(image, class_id).sum()) for class_id in quadrants}
+        deadline = time.monotonic() + timeout_secs
+        while True:
+            page.wait_for_timeout(2_000)
+            image = np.asarray(Image.open(BytesIO(page.screenshot(path=str(tmp_path / f"{name}.png")))).convert("RGB"))
+            seen = {class_id: int(class_pixels(image, class_id).sum()) for class_id in quadrants}
+            if all(count >= 20 for count in seen.values()) or time.monotonic() > deadline:
+                return seen
 
     try:
         wait_until(lambda: URL.search(stdout.read_text()) is not None, "the live view's address", process, 90)
@@ -473,7 +478,8 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
             (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
             os.killpg(server, signal.SIGKILL)
             wait_until(lambda: "live view lost" in stderr.read_text(), "the restart", process, 60)
-            page.wait_for_function("window.__opened_before_the_restart === undefined", timeout=60_000)
+            # Polled every second, not at each frame: a page behind a live stream draws few of them.
+            page.wait_for_function("window.__opened_before_the_restart === undefined", polling=1000, timeout=150_000)
             page.wait_for_selector("canvas", timeout=180_000)
             after = colours(page, "after_the_restart")
             note = page.locator("#ppg-viz-note").count()

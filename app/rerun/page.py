@@ -40,8 +40,25 @@ RECONNECT_SCRIPT = f"""
 <script>
 // ppg-viz: reload this page when its rerun server was restarted (rerun's viewer does not
 // re-connect by itself; the new server holds the whole run), and say so while none answers.
+// The asking runs in a worker: a busy viewer (software-rendered, behind a live stream) can
+// hold the page's own thread for seconds at a time.
 (() => {{
-  let server = null, missed = 0, note = null;
+  const asker = `
+    let server = null, missed = 0;
+    async function look() {{
+      try {{
+        const answer = await fetch("${{location.origin}}{STATUS_PATH}", {{ cache: "no-store", signal: AbortSignal.timeout(4000) }});
+        const status = await answer.json();
+        if (server !== null && status.server !== server) {{ postMessage("reload"); return; }}
+        server = status.server; missed = 0; postMessage("answered");
+      }} catch (error) {{
+        missed += 1;
+        if (missed >= 2) postMessage("silent");
+      }}
+      setTimeout(look, {LOOK_EVERY_MS});
+    }}
+    look();`;
+  let note = null;
   function say(text) {{
     if (text === null) {{ if (note) {{ note.remove(); note = null; }} return; }}
     if (!note) {{
@@ -53,21 +70,14 @@ RECONNECT_SCRIPT = f"""
     }}
     note.textContent = text;
   }}
-  async function look() {{
-    try {{
-      const answer = await fetch("{STATUS_PATH}", {{ cache: "no-store", signal: AbortSignal.timeout(4000) }});
-      const status = await answer.json();
-      if (server !== null && status.server !== server) {{ location.reload(); return; }}
-      server = status.server; missed = 0; say(null);
-    }} catch (error) {{
-      missed += 1;
-      if (missed >= 2) say("ppg-viz does not answer: training is paused by the system, has ended, or its " +
-        "rerun server is being restarted. The view shows what arrived so far; this page reloads by itself " +
-        "when a restarted server is back (run.rrd keeps everything: ppg-viz replay RUN/run.rrd).");
-    }}
-    setTimeout(look, {LOOK_EVERY_MS});
-  }}
-  look();
+  const worker = new Worker(URL.createObjectURL(new Blob([asker], {{ type: "text/javascript" }})));
+  worker.onmessage = (message) => {{
+    if (message.data === "reload") location.reload();
+    else if (message.data === "answered") say(null);
+    else say("ppg-viz does not answer: training is paused by the system, has ended, or its rerun server " +
+      "is being restarted. The view shows what arrived so far; this page reloads by itself when a " +
+      "restarted server is back (run.rrd keeps everything: ppg-viz replay RUN/run.rrd).");
+  }};
 }})();
 </script>
 """

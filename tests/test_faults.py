@@ -373,6 +373,27 @@ def test_the_live_view_draws_the_plane_and_closing_every_tab_leaves_training_run
     assert not {"live_view_lost", "live_view_back"} & {str(event["kind"]) for event in events(run_dir)}
 
 
+def class_colours(page, screenshot: Path, timeout_secs: float = 90) -> dict[int, int]:  # type: ignore[no-untyped-def]
+    """Pixels of each quadrant's class colour on a live view's page, once all four are drawn
+    (at least 20 pixels each) or the time is up; the last screenshot is kept at ``screenshot``."""
+    from io import BytesIO
+
+    import numpy as np
+    from PIL import Image
+
+    from ppg_core.plane import PointClass
+    from tests.test_browser import class_pixels
+
+    deadline = time.monotonic() + timeout_secs
+    while True:
+        page.wait_for_timeout(2_000)
+        image = np.asarray(Image.open(BytesIO(page.screenshot(path=str(screenshot)))).convert("RGB"))
+        quadrants = (PointClass.Q1, PointClass.Q2, PointClass.Q3, PointClass.Q4)
+        seen = {int(class_id): int(class_pixels(image, class_id).sum()) for class_id in quadrants}
+        if all(count >= 20 for count in seen.values()) or time.monotonic() > deadline:
+            return seen
+
+
 @pytest.mark.slow  # 3 minutes: a 45 s stall and two software-rendered pages
 @pytest.mark.skipif(
     shutil.which("chromium") is None, reason="Debian's chromium is not installed (make test installs it)"
@@ -384,25 +405,13 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
     the fixed parts sent again, rerun drew them in its default palette)."""
     from playwright.sync_api import sync_playwright
 
-    from ppg_core.plane import PointClass
-    from tests.test_browser import CHROMIUM_FLAGS, URL, class_pixels
+    from tests.test_browser import CHROMIUM_FLAGS, URL
 
     fast = list(FAST)
     fast[fast.index("--num-workers") + 1] = "1"
     fast[fast.index("--steps-per-epoch") + 1] = "2000"
     process = start_logged(tmp_path, "--epochs", "1000", "--out", str(tmp_path / "run"), *live_ports(), fast=fast)
     stdout, stderr = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
-    quadrants = (PointClass.Q1, PointClass.Q2, PointClass.Q3, PointClass.Q4)
-
-    def colours(page, name: str) -> dict[int, int]:  # type: ignore[no-untyped-def]
-        from io import BytesIO
-
-        import numpy as np
-        from PIL import Image
-
-        page.wait_for_timeout(20_000)  # a few epochs drawn
-        image = np.asarray(Image.open(BytesIO(page.screenshot(path=str(tmp_path / f"{name}.png")))).convert("RGB"))
-        return {class_id: int(class_pixels(image, class_id).sum()) for class_id in quadrants}
 
     try:
         wait_until(lambda: URL.search(stdout.read_text()) is not None, "the live view's address", process, 90)
@@ -412,22 +421,22 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
             page = browser.new_page(viewport={"width": 1600, "height": 900})
             page.goto(url)
             page.wait_for_selector("canvas", timeout=180_000)
-            before = colours(page, "before")
+            before = class_colours(page, tmp_path / "before.png")
             os.kill(process.pid, signal.SIGSTOP)  # the trainer only: the rerun server goes on and drops it
             time.sleep(45)
             os.kill(process.pid, signal.SIGCONT)
             wait_until(lambda: "live view re-connected" in stderr.read_text(), "the re-connection", process, 120)
-            after = colours(page, "after")
+            after = class_colours(page, tmp_path / "after.png")
             late = browser.new_page(viewport={"width": 1600, "height": 900})
             late.goto(url)
             late.wait_for_selector("canvas", timeout=180_000)
-            opened_after = colours(late, "opened_after")
+            opened_after = class_colours(late, tmp_path / "opened_after.png")
             browser.close()
     finally:
         os.kill(process.pid, signal.SIGCONT)
         os.killpg(process.pid, signal.SIGKILL)  # its rerun servers end with it (their guard sees its pipe close)
     for name, seen in (("before", before), ("after the stall", after), ("opened after it", opened_after)):
-        assert all(seen[class_id] >= 20 for class_id in quadrants), f"{name}: pixels per class colour {seen}"
+        assert all(count >= 20 for count in seen.values()), f"{name}: pixels per class colour {seen}"
 
 
 @pytest.mark.skipif(
@@ -440,30 +449,13 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
     reloads, and the page draws the four classes in their own colours, as when first opened."""
     from playwright.sync_api import sync_playwright
 
-    from ppg_core.plane import PointClass
-    from tests.test_browser import CHROMIUM_FLAGS, URL, class_pixels
+    from tests.test_browser import CHROMIUM_FLAGS, URL
 
     fast = list(FAST)
     fast[fast.index("--num-workers") + 1] = "1"
     fast[fast.index("--steps-per-epoch") + 1] = "2000"
     process = start_logged(tmp_path, "--epochs", "1000", "--out", str(tmp_path / "run"), *live_ports(), fast=fast)
     stdout, stderr = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
-    quadrants = (PointClass.Q1, PointClass.Q2, PointClass.Q3, PointClass.Q4)
-
-    def colours(page, name: str, timeout_secs: float = 90) -> dict[int, int]:  # type: ignore[no-untyped-def]
-        """Pixels of each class colour, once all four are drawn (or the time is up)."""
-        from io import BytesIO
-
-        import numpy as np
-        from PIL import Image
-
-        deadline = time.monotonic() + timeout_secs
-        while True:
-            page.wait_for_timeout(2_000)
-            image = np.asarray(Image.open(BytesIO(page.screenshot(path=str(tmp_path / f"{name}.png")))).convert("RGB"))
-            seen = {class_id: int(class_pixels(image, class_id).sum()) for class_id in quadrants}
-            if all(count >= 20 for count in seen.values()) or time.monotonic() > deadline:
-                return seen
 
     try:
         wait_until(lambda: URL.search(stdout.read_text()) is not None, "the live view's address", process, 90)
@@ -473,7 +465,7 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
             page = browser.new_page(viewport={"width": 1600, "height": 900})
             page.goto(url)
             page.wait_for_selector("canvas", timeout=180_000)
-            before = colours(page, "before")
+            before = class_colours(page, tmp_path / "before.png")
             page.evaluate("window.__opened_before_the_restart = true")  # a reload clears it
             (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
             os.killpg(server, signal.SIGKILL)
@@ -481,11 +473,11 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
             # Polled every second, not at each frame: a page behind a live stream draws few of them.
             page.wait_for_function("window.__opened_before_the_restart === undefined", polling=1000, timeout=150_000)
             page.wait_for_selector("canvas", timeout=180_000)
-            after = colours(page, "after_the_restart")
+            after = class_colours(page, tmp_path / "after_the_restart.png")
             note = page.locator("#ppg-viz-note").count()
             browser.close()
     finally:
         os.killpg(process.pid, signal.SIGKILL)  # its rerun servers end with it (their guard sees its pipe close)
     for name, seen in (("before", before), ("after the restart", after)):
-        assert all(seen[class_id] >= 20 for class_id in quadrants), f"{name}: pixels per class colour {seen}"
+        assert all(count >= 20 for count in seen.values()), f"{name}: pixels per class colour {seen}"
     assert note == 0, "the page says its server does not answer, though the restarted one does"

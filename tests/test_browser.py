@@ -163,6 +163,19 @@ def select_points_and_read_the_panel(page, image: np.ndarray) -> None:
     that point's class swatch (the colour of its class id), not the other's."""
     from ppg_core.plane import PointClass
 
+    def shot() -> np.ndarray:
+        return np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
+
+    # The viewer may still be loading the file when the first cloud is drawn, and the time cursor
+    # then moves on to a later epoch's cloud: pick dots only once the plane view holds still.
+    plane = (slice(int(0.09 * image.shape[0]), int(0.73 * image.shape[0])), slice(0, int(0.33 * image.shape[1])))
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        page.wait_for_timeout(2000)
+        latest = shot()
+        if np.array_equal(latest[plane], image[plane]):
+            break
+        image = latest
     panel = slice(int(0.74 * image.shape[1]), None)  # the selection panel, on the right
     # Not Q3: its blue is close to the viewer's own selection highlight.
     chosen = [(class_id, a_dot_of(image, class_id)) for class_id in (PointClass.Q4, PointClass.Q1, PointClass.Q2)]
@@ -170,7 +183,10 @@ def select_points_and_read_the_panel(page, image: np.ndarray) -> None:
     assert len(chosen) == 2, "fewer than two classes drawn with a whole dot"
     for (class_id, (x, y)), (other, _) in zip(chosen, chosen[::-1], strict=True):
         page.keyboard.press("Escape")  # clear the previous selection
-        for _attempt in range(3):  # the software-rasterised viewer can drop a click while it draws a slow frame
+        for attempt in range(3):  # the software-rasterised viewer can drop a click while it draws a slow frame
+            if attempt:  # pick the dot again from what is drawn now
+                page.keyboard.press("Escape")
+                x, y = a_dot_of(shot(), class_id) or (x, y)
             page.mouse.move(x - 4, y)
             page.wait_for_timeout(300)
             page.mouse.move(x, y)
@@ -178,10 +194,10 @@ def select_points_and_read_the_panel(page, image: np.ndarray) -> None:
             # One instant click: a press held across frames reads as the start of a drag, not a click.
             page.mouse.click(x, y)
             page.wait_for_timeout(2500)
-            shot = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
+            after = shot()
             swatch, wrong = (
-                int(class_pixels(shot[:, panel], class_id).sum()),
-                int(class_pixels(shot[:, panel], other).sum()),
+                int(class_pixels(after[:, panel], class_id).sum()),
+                int(class_pixels(after[:, panel], other).sum()),
             )
             if swatch >= 20 and wrong < 20:
                 break

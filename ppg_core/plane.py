@@ -116,6 +116,14 @@ class PlaneCounts:
         return rule.counted(self)
 
 
+def even_subsample(count: int, limit: int) -> np.ndarray | None:
+    """``[limit]`` indexes spread evenly over ``range(count)`` (first and last kept), so a
+    subsample keeps the cloud's shape; None when ``count <= limit`` (keep every point)."""
+    if count <= limit:
+        return None
+    return np.linspace(0, count - 1, limit).round().astype(np.int64)
+
+
 def plane_counts(
     adv: torch.Tensor | np.ndarray,
     log_ratio: torch.Tensor | np.ndarray,

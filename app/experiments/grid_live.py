@@ -50,7 +50,6 @@ import csv
 import functools
 import os
 import sys
-import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -62,7 +61,7 @@ import rerun as rr
 
 from ppg_core.records import EventKind
 
-from ..rerun.live import LIVE_FLUSH_SECS, LiveView
+from ..rerun.live import LiveView, flush_live_stream
 from .grid_plane import PLANE_FILE, LatestPlane, read_plane_file
 from .grid_recording import (
     EVENTS_PATH,
@@ -374,17 +373,11 @@ class GridView:
         self.file_recording.flush()
         if self.live_recording is None or self.live is None:
             return
-        try:
-            self.live_recording.flush(timeout_sec=LIVE_FLUSH_SECS)
-        except RuntimeError as error:  # rerun's flush raises RuntimeError for a sink's failure
-            broken, self.live_recording = self.live_recording, None
-            # Dropping a stream waits for its gRPC thread: not on the driver's, in case it waits on a hung server.
-            threading.Thread(target=broken.disconnect, name="grid-live-stream-close", daemon=True).start()
-            url = self.live.recover(str(error))
-            if url is not None:
-                self.live_recording = self._open(rr.GrpcSink(url), fixed_parts=False)
+        broke = flush_live_stream(self.live_recording, self.live)
+        if broke is None:
+            self.live.confirm()
             return
-        self.live.confirm()
+        self.live_recording = None if broke.url is None else self._open(rr.GrpcSink(broke.url), fixed_parts=False)
 
     def _say_live(self, kind: EventKind, message: str) -> None:
         """A loss or recovery of the live view (LiveView prints its line itself): into the grid's events."""

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ppg_core.algorithms import algorithm
-from ppg_core.plane import classify_points
+from ppg_core.plane import classify_points, even_subsample
 from ppg_core.records import BaseObserver, EpochRecord, IterationRecord, RunInfo
 from ppg_core.settings import Settings
 
@@ -58,16 +58,12 @@ class LatestPlane:
         return classify_points(self.advantages, self.log_ratio, upper_line=upper, lower_line=lower)
 
 
-def even_subsample(count: int, limit: int) -> np.ndarray:
-    """``[min(count, limit)]`` indexes spread evenly over ``range(count)``."""
-    if count <= limit:
-        return np.arange(count)
-    return np.linspace(0, count - 1, limit).round().astype(np.int64)
-
-
 def write_plane_file(run_dir: Path, record: IterationRecord, algo: str, *, max_points: int = PLANE_POINTS) -> Path:
     """Write ``record``'s plane (an even subsample of ``max_points``) to ``run_dir/plane_latest.npz``, atomically."""
-    chosen = even_subsample(int(record.log_ratio.shape[0]), max_points)
+    count = int(record.log_ratio.shape[0])
+    chosen = even_subsample(count, max_points)
+    if chosen is None:
+        chosen = np.arange(count)
     path = run_dir / PLANE_FILE
     temporary = path.with_name(path.name + ".tmp")
     with open(temporary, "wb") as handle:

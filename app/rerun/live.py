@@ -20,7 +20,9 @@ import os
 import sys
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 from ppg_core.records import EventKind
 
@@ -188,3 +190,40 @@ class LiveView:
     def stop(self) -> None:
         with self._lock:
             self.viewer.stop()
+
+
+class LiveStream(Protocol):
+    """What :func:`flush_live_stream` needs of a live ``rerun.RecordingStream``."""
+
+    def flush(self, *, timeout_sec: float) -> None: ...
+
+    def disconnect(self) -> None: ...
+
+
+class Recovers(Protocol):
+    """What :func:`flush_live_stream` needs of the live link (:class:`LiveView`)."""
+
+    def recover(self, why: str) -> str | None: ...
+
+
+@dataclass(frozen=True)
+class StreamBroke:
+    """A live stream's flush failed: ``url`` is where to stream now, or None to stop streaming live."""
+
+    url: str | None
+
+
+def flush_live_stream(stream: LiveStream, live: Recovers | None) -> StreamBroke | None:
+    """Flush ``stream`` for at most :data:`LIVE_FLUSH_SECS`; None when it held.
+
+    One that broke (the rerun server died, or dropped the connection of a process that stalled)
+    is dropped and ``live`` is asked where to stream now (:meth:`LiveView.recover`). The training
+    run's recorder and the grid's view both flush through here, so they recover alike."""
+    try:
+        stream.flush(timeout_sec=LIVE_FLUSH_SECS)
+    except RuntimeError as error:  # rerun's flush raises RuntimeError for a sink's failure
+        # Dropping a stream waits for its gRPC thread: never on the caller's thread, in case that
+        # gRPC thread waits on a server that takes no data.
+        threading.Thread(target=stream.disconnect, name="live-stream-close", daemon=True).start()
+        return StreamBroke(live.recover(str(error)) if live is not None else None)
+    return None

@@ -30,7 +30,7 @@ import numpy as np
 import rerun as rr
 
 from ppg_core.algorithms import PPG_CLIP, ClipRule, algorithm
-from ppg_core.plane import classify_points
+from ppg_core.plane import classify_points, even_subsample
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo, Settings
 from ppg_core.settings import KeepSchedule
 
@@ -38,7 +38,7 @@ from ..palette import AXIS_LINE, CLIP_LINE, KL_COLOURS, OBJECTIVE_COLOURS
 from ..plane_geometry import X_EXTENT, Y_EXTENT, PlaneLines
 from .blueprint import blueprint
 from .compact import CompactionError, compact_recording
-from .live import LIVE_FLUSH_SECS, LIVE_HANG_SECS
+from .live import LIVE_HANG_SECS, flush_live_stream
 from .plane import log_clip, log_plane_frame
 
 P = ParamSpec("P")
@@ -377,10 +377,7 @@ class RerunRecorder(BaseObserver):
 
     def _subsample(self, count: int, limit: int | None = None) -> np.ndarray | None:
         limits = [value for value in (self.budget.max_points, limit) if value is not None]
-        limit = min(limits) if limits else None
-        if limit is None or count <= limit:
-            return None
-        return np.linspace(0, count - 1, limit).round().astype(np.int64)
+        return even_subsample(count, min(limits)) if limits else None
 
     def _log_points(self, recording: rr.RecordingStream, records: list[IterationRecord], limit: int | None = None) -> None:
         # ppg-viz's own epochs share one batch; a library's minibatch loop has one per pass.
@@ -504,18 +501,13 @@ class RerunRecorder(BaseObserver):
         now and open a new stream there, or stop streaming live (the file goes on)."""
         if self.live_recording is None:
             return
-        try:
-            self.live_recording.flush(timeout_sec=LIVE_FLUSH_SECS)
-        except RuntimeError as error:  # rerun's flush raises RuntimeError for a sink's failure
-            broken, self.live_recording = self.live_recording, None
-            # Dropping a stream waits for its gRPC thread: never on this thread, in case that
-            # thread waits on a server that takes no data.
-            threading.Thread(target=broken.disconnect, name="live-stream-close", daemon=True).start()
-            url = self.live.recover(str(error)) if self.live is not None else None
-            if url is None:
+        broke = flush_live_stream(self.live_recording, self.live)
+        if broke is not None:
+            self.live_recording = None
+            if broke.url is None:
                 self.live_lost = True
                 return
-            self.grpc_url = url
+            url = self.grpc_url = broke.url
             # The server holds the run's fixed parts: the one that dropped the stream from the
             # first stream, a restarted one from the run's files. Sent again, the plane's class
             # annotation is not found any more and the viewer draws rerun's default palette

@@ -14,7 +14,7 @@ import numpy as np
 import viser.uplot as uplot
 
 from ppg_core.algorithms import PPG_CLIP, PPO_CLIP
-from ppg_core.plane import PointClass, classify_points
+from ppg_core.plane import PointClass, classify_points, even_subsample
 
 from ..palette import CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
 from ..plane_geometry import PlaneLines
@@ -44,8 +44,8 @@ def plane_columns(
     """
     advantages = np.asarray(advantages, dtype=np.float32)
     log_ratio = np.asarray(log_ratio, dtype=np.float32)
-    if advantages.shape[0] > max_points:  # an even subsample keeps the cloud's shape
-        chosen = np.linspace(0, advantages.shape[0] - 1, max_points).round().astype(np.int64)
+    chosen = even_subsample(advantages.shape[0], max_points)
+    if chosen is not None:
         advantages, log_ratio = advantages[chosen], log_ratio[chosen]
         highlight = None if highlight is None else highlight[chosen]
     order = np.argsort(advantages, kind="stable")  # uPlot wants x ascending

@@ -261,12 +261,14 @@ def test_the_grid_view_outlives_its_rerun_server(tmp_path: Path) -> None:
         live.viewer.process.wait()
         with open(progress, "a") as handle:
             handle.write(progress_row(1))
-        view.update(manifest, {key.name: 1})  # the live stream's flush fails here, or at the next look
-        with open(progress, "a") as handle:
-            handle.write(progress_row(2))
+        # The next look sees the server gone (whether or not rerun's client has noticed) and restarts it.
         view.update(manifest, {key.name: 1})
         assert not view.failed and not live.lost
         assert live.viewer.process.pid != first and live.viewer.process.poll() is None
+        with open(progress, "a") as handle:
+            handle.write(progress_row(2))
+        view.update(manifest, {key.name: 1})
+        assert live.recoveries == 1 and live.viewer.process.poll() is None  # one restart, not a second
         assert (live.viewer.grpc_port, live.viewer.web_port) == (grpc_port, web_port)
     finally:
         view.close()

@@ -122,6 +122,11 @@ class LiveView:
             )
             return self.viewer.grpc_url
 
+    def server_ended(self) -> bool:
+        """Whether the server's process has ended: its stream cannot hold, even where rerun's
+        client has not noticed yet (a flush with nothing in flight returns quietly)."""
+        return self.viewer.process.poll() is not None
+
     def serving(self) -> bool:
         """Whether the view is there, or coming back: a server that :meth:`unblock` stopped is
         restarted by the recorder, whose call it freed."""
@@ -203,7 +208,9 @@ class LiveStream(Protocol):
 class Recovers(Protocol):
     """What :func:`flush_live_stream` needs of the live link (:class:`LiveView`)."""
 
-    def recover(self, why: str) -> str | None: ...
+    def server_ended(self) -> bool: ...
+
+    def recover(self, reason: str) -> str | None: ...
 
 
 @dataclass(frozen=True)
@@ -216,14 +223,20 @@ class StreamBroke:
 def flush_live_stream(stream: LiveStream, live: Recovers | None) -> StreamBroke | None:
     """Flush ``stream`` for at most :data:`LIVE_FLUSH_SECS`; None when it held.
 
-    One that broke (the rerun server died, or dropped the connection of a process that stalled)
-    is dropped and ``live`` is asked where to stream now (:meth:`LiveView.recover`). The training
+    One that broke (the rerun server died, or dropped the connection of a process that stalled),
+    or whose server's process has ended, is dropped and ``live`` is asked where to stream now (:meth:`LiveView.recover`). The training
     run's recorder and the grid's view both flush through here, so they recover alike."""
     try:
         stream.flush(timeout_sec=LIVE_FLUSH_SECS)
     except RuntimeError as error:  # rerun's flush raises RuntimeError for a sink's failure
-        # Dropping a stream waits for its gRPC thread: never on the caller's thread, in case that
-        # gRPC thread waits on a server that takes no data.
-        threading.Thread(target=stream.disconnect, name="live-stream-close", daemon=True).start()
-        return StreamBroke(live.recover(str(error)) if live is not None else None)
-    return None
+        reason = str(error)
+    else:
+        # rerun's client may not have noticed a dead server yet (seen: two flushes after a
+        # SIGKILL returned quietly); the next epoch's data would go nowhere.
+        if live is None or not live.server_ended():
+            return None
+        reason = "the server's process ended"
+    # Dropping a stream waits for its gRPC thread: never on the caller's thread, in case that
+    # gRPC thread waits on a server that takes no data.
+    threading.Thread(target=stream.disconnect, name="live-stream-close", daemon=True).start()
+    return StreamBroke(live.recover(reason) if live is not None else None)

@@ -180,7 +180,6 @@ class TrainCommand:
         from ppg_core.settings import KeepSchedule
         from ppg_core.trainer import Trainer
 
-        from .memory import ReturnFreedMemory
         from .progress import TerminalProgress
         from .rerun.recorder import PlaneBudget, RerunRecorder
         from .robot import RobotRenderer
@@ -213,7 +212,6 @@ class TrainCommand:
             )
             observers.append(renderer)
         observers.append(QueuedObserver(recorder))
-        observers.append(ReturnFreedMemory())
         try:
             trainer = Trainer(
                 config, run_dir=run_dir, observers=observers, control=control, resume=config.resume is not None

@@ -112,3 +112,18 @@ def test_the_page_is_rerun_s_own_with_the_reconnect_script_and_a_status() -> Non
         with RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port) as other:
             assert other.page is not None and other.page.server_id != status["server"], "each server its own id"
     assert port_is_free("127.0.0.1", viewer.web_port) and port_is_free("127.0.0.1", viewer.viewer_port)
+
+
+def test_a_browser_gone_mid_answer_is_no_traceback_and_other_failures_are_one_line(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """While the trainer is stopped (SIGSTOP) the page's looks at the status are given up; answered
+    when it continues, to closed sockets, each printed a traceback (seen in the stall test)."""
+    from ppg_viz.rerun.page import page_server_error
+
+    for gone in (BrokenPipeError(32, "Broken pipe"), ConnectionResetError(104, "Connection reset by peer")):
+        page_server_error(gone, ("127.0.0.1", 50000))
+    assert capsys.readouterr().err == ""
+    page_server_error(ValueError("bad request line"), ("127.0.0.1", 50000))
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ppg-viz: ") and "bad request line" in lines[0]

@@ -23,6 +23,7 @@ import json
 import os
 import shutil
 import socket
+import sys
 import threading
 import urllib.parse
 import uuid
@@ -82,6 +83,17 @@ RECONNECT_SCRIPT = f"""
 </script>
 """
 
+def page_server_error(error: BaseException | None, client_address: tuple[str, int]) -> None:
+    """What the page's server says when answering a request failed (socketserver prints a traceback).
+
+    A browser that went away mid-answer is not an error: a page reloaded or closed, or a look at
+    the status given up while the trainer was stopped (answered when it continues, to a closed
+    socket). Anything else is one line."""
+    if isinstance(error, ConnectionError):
+        return
+    print(f"ppg-viz: the live view's page server could not answer {client_address[0]}: {error!r}", file=sys.stderr)
+
+
 _HOP_BY_HOP = {"connection", "keep-alive", "transfer-encoding", "te", "trailer", "upgrade", "content-length"}
 
 
@@ -125,6 +137,9 @@ class ViewerPage:
         class Server(http.server.ThreadingHTTPServer):
             daemon_threads = True
             allow_reuse_address = True  # a restarted view re-binds its port at once
+
+            def handle_error(self, request: object, client_address: tuple[str, int]) -> None:
+                page_server_error(sys.exc_info()[1], client_address)
 
         family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
         Server.address_family = family

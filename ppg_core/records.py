@@ -164,7 +164,6 @@ EventKind = Literal[
     "env_worker_died",
     "live_view_lost",
     "live_view_back",
-    "live_view_behind",
     "robot_view_lost",
     "robot_clip_cut",
     "health",

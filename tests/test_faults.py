@@ -481,31 +481,3 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
     for name, seen in (("before", before), ("after the restart", after)):
         assert all(count >= 20 for count in seen.values()), f"{name}: pixels per class colour {seen}"
     assert note == 0, "the page says its server does not answer, though the restarted one does"
-
-
-def test_a_flush_that_timed_out_keeps_the_stream_while_the_server_works_not_when_it_is_stopped(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    """A live flush that waited its 10 s: a server using CPU is at work (pages drawing on the same
-    cores), so the stream is kept, three times in a row at most and said once; a stopped one is
-    hung and restarted as before. Real processes in their own groups stand in for the server."""
-    from types import SimpleNamespace
-
-    from ppg_viz.rerun.live import LiveView
-
-    working = subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
-    stopped = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], start_new_session=True)
-    try:
-        live = LiveView(SimpleNamespace(process=working), tmp_path / "run.rrd")  # type: ignore[arg-type]
-        assert [live.busy_not_hung() for _ in range(4)] == [True, True, True, False], "three waits in a row at most"
-        live.kept_up()  # a flush held: a new count
-        assert live.busy_not_hung()
-        said = capsys.readouterr().err
-        assert said.count("live view behind") == 1 and len(said.splitlines()) == 1, said
-        os.killpg(stopped.pid, signal.SIGSTOP)
-        hung = LiveView(SimpleNamespace(process=stopped), tmp_path / "run.rrd")  # type: ignore[arg-type]
-        assert not hung.busy_not_hung()
-    finally:
-        for process in (working, stopped):
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()

@@ -19,7 +19,6 @@ from __future__ import annotations
 import os
 import sys
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +27,7 @@ from typing import Protocol
 from ppg_core.records import EventKind
 
 from ..serving import ServeError
-from .viewer import RerunWebViewer, group_cpu_secs
+from .viewer import RerunWebViewer
 
 LIVE_FLUSH_SECS = 10.0
 """How long an epoch's flush waits for the live stream: longer means the server took no data
@@ -38,12 +37,6 @@ LIVE_HANG_SECS = 20.0
 """A recorder call this long is held by the live stream: rerun's send waits for room in a
 queue that a hung server does not drain, and no timeout applies there. The server is then
 stopped, which frees the call with an error, and restarted."""
-
-BUSY_LOOK_SECS = 1.0
-"""How long a flush that timed out watches the server's CPU time (:meth:`LiveView.busy_not_hung`)."""
-
-BUSY_MIN_CPU_SECS = 0.05
-"""CPU seconds the server must use in :data:`BUSY_LOOK_SECS` to count as at work."""
 
 MAX_RECOVERIES_IN_A_ROW = 3
 """Recoveries with no successful send between them before the live view is given up (a
@@ -94,8 +87,6 @@ class LiveView:
         self._hung_pid: int | None = None
         """The server :meth:`unblock` stopped."""
         self._lock = threading.Lock()
-        self._busy_in_a_row = 0
-        self._said_behind = False
 
     @property
     def grpc_url(self) -> str:
@@ -130,36 +121,6 @@ class LiveView:
                 f"({reason}); the view misses what was sent just before, {self.rrd_path.name} keeps it"
             )
             return self.viewer.grpc_url
-
-    def busy_not_hung(self) -> bool:
-        """An epoch's flush timed out: whether the server is at work (it used CPU over the next
-        :data:`BUSY_LOOK_SECS`), so the stream is kept rather than the server restarted. On a
-        small machine with pages open, the pages' drawing and a late page replaying the run take
-        the cores the server needs; a restart would only make every page reload and replay
-        again. A hung server (stopped, deadlocked) uses none. At most
-        :data:`MAX_RECOVERIES_IN_A_ROW` times in a row; said once."""
-        if self._busy_in_a_row >= MAX_RECOVERIES_IN_A_ROW:
-            return False
-        group = self.viewer.process.pid
-        before = group_cpu_secs(group)
-        time.sleep(BUSY_LOOK_SECS)
-        after = group_cpu_secs(group)
-        if before is None or after is None or after - before < BUSY_MIN_CPU_SECS:
-            return False
-        self._busy_in_a_row += 1
-        if not self._said_behind:
-            self._said_behind = True
-            self._report(
-                "live_view_behind",
-                f"live view behind: the rerun server (pid {group}) took more than {LIVE_FLUSH_SECS:.0f} s for an "
-                f"epoch's data while at work (pages drawing on this machine); training goes on, the view catches "
-                f"up, {self.rrd_path.name} keeps everything",
-            )
-        return True
-
-    def kept_up(self) -> None:
-        """An epoch's flush held: the next timeout starts a new count (:meth:`busy_not_hung`)."""
-        self._busy_in_a_row = 0
 
     def server_ended(self) -> bool:
         """Whether the server's process has ended: its stream cannot hold, even where rerun's
@@ -249,10 +210,6 @@ class Recovers(Protocol):
 
     def server_ended(self) -> bool: ...
 
-    def busy_not_hung(self) -> bool: ...
-
-    def kept_up(self) -> None: ...
-
     def recover(self, reason: str) -> str | None: ...
 
 
@@ -273,14 +230,10 @@ def flush_live_stream(stream: LiveStream, live: Recovers | None) -> StreamBroke 
         stream.flush(timeout_sec=LIVE_FLUSH_SECS)
     except RuntimeError as error:  # rerun's flush raises RuntimeError for a sink's failure
         reason = str(error)
-        if "timed out" in reason and live is not None and live.busy_not_hung():
-            return None  # the stream holds; its data goes on being sent
     else:
         # rerun's client may not have noticed a dead server yet (seen: two flushes after a
         # SIGKILL returned quietly); the next epoch's data would go nowhere.
         if live is None or not live.server_ended():
-            if live is not None:
-                live.kept_up()
             return None
         reason = "the server's process ended"
     # Dropping a stream waits for its gRPC thread: never on the caller's thread, in case that

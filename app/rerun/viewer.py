@@ -71,29 +71,6 @@ def _group_alive(group: int, leader: subprocess.Popen[bytes]) -> bool:
     return True
 
 
-def group_cpu_secs(group: int) -> float | None:
-    """CPU seconds (user and system) that the processes of ``group`` have used so far, from
-    ``/proc`` (Linux); None where there is no ``/proc``."""
-    ticks_per_sec = os.sysconf("SC_CLK_TCK")
-    try:
-        entries = os.listdir("/proc")
-    except OSError:
-        return None
-    total = 0
-    for entry in entries:
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat", "rb") as handle:
-                fields = handle.read().rsplit(b")", 1)[1].split()
-        except OSError:  # gone meanwhile, or not ours to read
-            continue
-        # After the command's closing parenthesis: state, ppid, pgrp, ..., utime and stime (fields 14, 15 of stat(5)).
-        if int(fields[2]) == group:
-            total += int(fields[11]) + int(fields[12])
-    return total / ticks_per_sec
-
-
 @dataclass
 class RerunWebViewer:
     """A running ``rerun --serve-web``: a gRPC server (``grpc_port``), and the web viewer page

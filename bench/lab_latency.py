@@ -53,11 +53,8 @@ from pathlib import Path
 from typing import Any
 
 import tyro
+from chromium import CHROMIUM_FLAGS
 from playwright.sync_api import Page, sync_playwright
-
-CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--disable-background-networking",
-                  "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
-"""Headless Chromium on a machine without a GPU (never WebGPU: it crashes on SwiftShader)."""
 
 PAGE_PROBE = """
 (() => {

@@ -45,11 +45,8 @@ from pathlib import Path
 from typing import TextIO
 
 import tyro
+from chromium import CHROMIUM_FLAGS
 from playwright.sync_api import sync_playwright
-
-CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--disable-background-networking",
-                  "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
-"""Headless Chromium on a machine without a GPU (never WebGPU: it crashes on SwiftShader)."""
 
 RENDERER_NICE = 19
 """app/robot.py lowers its render process to this priority; the env workers keep the trainer's."""

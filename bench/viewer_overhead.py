@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
+from chromium import CHROMIUM_FLAGS
 
 from ppg_core.config import TrainConfig
 from ppg_core.records import QueuedObserver
@@ -31,10 +32,6 @@ from ppg_core.trainer import Trainer
 from ppg_viz.rerun.recorder import RerunRecorder
 from ppg_viz.rerun.viewer import RerunWebViewer
 from ppg_viz.robot import RobotRenderer
-
-CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader", "--disable-background-networking",
-                  "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
-"""As a user's browser runs it (no flag that speeds rerun's viewer up); software WebGL, no GPU here."""
 
 
 @contextlib.contextmanager

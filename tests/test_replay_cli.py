@@ -127,3 +127,28 @@ def test_a_browser_gone_mid_answer_is_no_traceback_and_other_failures_are_one_li
     page_server_error(ValueError("bad request line"), ("127.0.0.1", 50000))
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 1 and lines[0].startswith("ppg-viz: ") and "bad request line" in lines[0]
+
+
+def test_the_page_serves_a_replay_s_files_whole_and_says_what_it_cannot(tmp_path: Path) -> None:
+    """A replay's files are fetched from the page: byte for byte; a name it does not serve is a 404,
+    a served file gone from its folder a 500, each with one line saying which."""
+    import urllib.error
+    import urllib.request
+
+    from ppg_viz.rerun.page import FILES_PATH, ViewerPage
+
+    kept, gone = tmp_path / "run.rrd", tmp_path / "gone.rrd"
+    kept.write_bytes(bytes(range(256)) * 5000)
+    (port,) = free_ports(1)
+    page = ViewerPage("127.0.0.1", port, "127.0.0.1", 1, {"0/run.rrd": kept, "1/run.rrd": gone}).start()
+    try:
+        base = f"http://127.0.0.1:{port}{FILES_PATH}"
+        assert urllib.request.urlopen(f"{base}0/run.rrd", timeout=30).read() == kept.read_bytes()
+        for name, status in (("2/run.rrd", 404), ("1/run.rrd", 500)):
+            with pytest.raises(urllib.error.HTTPError) as answer:
+                urllib.request.urlopen(f"{base}{name}", timeout=30)
+            body = answer.value.read().decode()
+            assert answer.value.code == status and body.startswith("ppg-viz: ") and body.count("\n") == 1, body
+            assert name in body
+    finally:
+        page.stop()

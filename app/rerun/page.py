@@ -83,6 +83,7 @@ RECONNECT_SCRIPT = f"""
 </script>
 """
 
+
 def page_server_error(error: BaseException | None, client_address: tuple[str, int]) -> None:
     """What the page's server says when answering a request failed (socketserver prints a traceback).
 
@@ -190,7 +191,13 @@ class ViewerPage:
                 request, 404, [("Content-Type", "text/plain")], f"ppg-viz: no file {name}\n".encode(), send_body
             )
             return
-        with contextlib.suppress(OSError), open(path, "rb") as handle:  # OSError: the browser went away
+        try:
+            handle = open(path, "rb")  # noqa: SIM115  (closed below)
+        except OSError as error:  # a replay's compacted copy gone from its temporary folder
+            message = f"ppg-viz: cannot read {name}: {error.strerror}\n".encode()
+            self._reply(request, 500, [("Content-Type", "text/plain")], message, send_body)
+            return
+        with handle, contextlib.suppress(ConnectionError):  # the browser went away
             request.send_response(200)
             request.send_header("Content-Type", "application/octet-stream")
             request.send_header("Content-Length", str(os.fstat(handle.fileno()).st_size))

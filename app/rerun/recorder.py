@@ -497,9 +497,9 @@ class RerunRecorder(BaseObserver):
         self._flush_live()
 
     def _flush_live(self) -> None:
-        """Flush the live stream. One that broke (the rerun server died, or dropped the
-        connection of a trainer that stalled) raises here: ask the live link where to stream
-        now and open a new stream there, or stop streaming live (the file goes on)."""
+        """Flush the live stream. One that broke (:func:`ppg_viz.rerun.live.flush_live_stream`:
+        the rerun server died, or dropped the connection of a trainer that stalled) is replaced
+        by a new stream to where the live link says, or live streaming stops (the file goes on)."""
         if self.live_recording is None:
             return
         broke = flush_live_stream(self.live_recording, self.live)

@@ -210,8 +210,17 @@ class BaseObserver:
     def on_run_end(self) -> None:
         pass
 
+    def on_idle(self) -> None:
+        """Not the trainer's: :class:`QueuedObserver` calls it, on its thread, once the run has
+        sent nothing for a while (paused, stepping, or between an epoch's end and its next
+        snapshot), so that what the observer holds back can go out."""
+
 
 _CLOSE = object()
+
+IDLE_SECS = 2.0
+"""Seconds without a record before :class:`QueuedObserver` calls its observer's ``on_idle``:
+longer than the gaps within an update and between its last snapshot and the epoch's end."""
 
 
 class QueuedObserver(BaseObserver):
@@ -219,11 +228,14 @@ class QueuedObserver(BaseObserver):
 
     When the queue is full, plane snapshots (iteration records) are dropped, never epoch
     records or events; drops are counted and reported as a ``dropped_frames`` event to the
-    wrapped observer itself, once the queue has room again.
+    wrapped observer itself, once the queue has room again. When no record came for
+    ``idle_secs`` it calls the observer's ``on_idle`` once, until the next record arrives.
     """
 
-    def __init__(self, inner: Observer, *, max_queued: int = 256) -> None:
+    def __init__(self, inner: Observer, *, max_queued: int = 256, idle_secs: float = IDLE_SECS) -> None:
         self.inner = inner
+        self.idle_secs = idle_secs
+        """Quiet seconds before the observer's ``on_idle`` (if it has one) is called, once per quiet spell."""
         self.dropped = 0
         self._unreported_drops = 0
         self._failed_methods: set[str] = set()
@@ -232,8 +244,15 @@ class QueuedObserver(BaseObserver):
         self._thread.start()
 
     def _drain(self) -> None:
+        on_idle = getattr(self.inner, "on_idle", None)
+        told_idle = True  # nothing to send before the first record
         while True:
-            method, record = self._queue.get()
+            try:
+                method, record = self._queue.get(timeout=None if told_idle or on_idle is None else self.idle_secs)
+            except queue.Empty:
+                method, record, told_idle = "on_idle", None, True
+            else:
+                told_idle = False
             if method is _CLOSE:
                 return
             try:

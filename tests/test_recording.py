@@ -165,3 +165,101 @@ def label_texts(path: Path) -> list[str]:
         if chunk.entity_path.lstrip("/") == "plane/label":
             texts += [row[0] for row in chunk.to_record_batch().column("Points2D:labels").to_pylist() if row]
     return texts
+
+
+def test_the_live_stream_sends_what_it_holds_at_once_each_call_at_its_own_threads_time(tmp_path: Path) -> None:
+    """The live view's stream (HeldStream) sends nothing until it is released (an open page
+    redraws once per arrival), then every call in order: each ``log`` at the time its own
+    thread had set, as rerun itself would have sent it, and ``send_columns`` at its own times."""
+    import threading
+
+    from ppg_viz.rerun.live import HeldStream
+
+    path = tmp_path / "live.rrd"
+    stream = rr.RecordingStream("ppg_viz_test", recording_id="held")
+    stream.set_sinks(rr.FileSink(str(path)))
+    held = HeldStream(stream)
+    held.set_time("update", sequence=7)
+
+    def robot_thread() -> None:  # the robot renderer logs its frames from a thread of its own
+        held.set_time("update", sequence=100)
+        held.set_time("frame", sequence=3)
+        held.log("robot/value", rr.Scalars([3.0]))
+
+    thread = threading.Thread(target=robot_thread)
+    thread.start()
+    thread.join()
+    held.log("entropy", rr.Scalars([1.5]))
+    held.send_columns(
+        "kl/k1", indexes=[rr.TimeColumn("update", sequence=[8, 9])], columns=rr.Scalars.columns(scalars=[0.1, 0.2])
+    )
+    stream.flush()
+    assert held.holds == 3
+    assert scalar_rows(path) == {}, "nothing reaches the sink before the release"
+    held.flush(timeout_sec=10)
+    assert held.holds == 0
+    assert scalar_rows(path) == {
+        "robot/value": [(100, 3, 3.0)],
+        "entropy": [(7, None, 1.5)],
+        "kl/k1": [(8, None, 0.1), (9, None, 0.2)],
+    }
+
+
+def scalar_rows(path: Path) -> dict[str, list[tuple[int | None, int | None, float]]]:
+    """Each scalar entity's rows in a file: (update, frame, value)."""
+    import warnings
+
+    rows: dict[str, list[tuple[int | None, int | None, float]]] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a file still open has no footer
+        chunks = list(RrdReader(str(path)).stream())
+    for chunk in chunks:
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" not in batch.schema.names:
+            continue
+        names = batch.schema.names
+        updates, frames, values = (
+            batch.column(name).to_pylist() if name in names else [None] * batch.num_rows
+            for name in ("update", "frame", "Scalars:scalars")
+        )
+        for update, frame, value in zip(updates, frames, values, strict=True):
+            rows.setdefault(chunk.entity_path.lstrip("/"), []).append((update, frame, round(value[0], 6)))
+    return rows
+
+
+def test_a_paused_run_s_step_reaches_the_live_view(tmp_path: Path) -> None:
+    """The live stream goes out once an epoch; a run paused mid-epoch sends what it holds once it
+    has been quiet a while (QueuedObserver's ``on_idle``), so the view shows the stepped snapshot."""
+    import threading
+
+    from ppg_core.control import Control
+
+    run_dir, live_file = tmp_path / "run", tmp_path / "live.rrd"
+    recorder = RerunRecorder(run_dir / "run.rrd", live_sink=lambda: rr.FileSink(str(live_file)))
+    seen, control = Recorder(), Control(paused=True)
+    config = TrainConfig(env="InvertedPendulumBulletEnv-v0", epochs=2, steps_per_epoch=200, num_envs=2,
+                         num_workers=1, max_iterations=6, value_iterations=2, robot_every=0)  # fmt: skip
+    trainer = Trainer(config, run_dir=run_dir, observers=[seen, QueuedObserver(recorder, idle_secs=0.5)], control=control)
+    thread = threading.Thread(target=trainer.run)
+    thread.start()
+    try:
+        control.step_iteration()  # the roll-out and snapshot 0, then paused again
+        deadline = time.monotonic() + 120
+        while not seen.iterations and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert [record.iteration for record in seen.iterations] == [0]
+        control.step_iteration()
+        while len(seen.iterations) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        stepped = seen.iterations[-1]
+        assert (stepped.epoch, stepped.iteration) == (0, 1)
+        live_updates: list[int] = []
+        while stepped.update not in live_updates and time.monotonic() < deadline:
+            time.sleep(0.5)
+            points = read_run(live_file).points if live_file.exists() else None
+            live_updates = [int(update) for update in points["update"]] if points is not None and len(points) else []
+        assert stepped.update in live_updates, "the paused run's last snapshot never reached the live view"
+    finally:
+        control.stop()
+        thread.join(timeout=120)
+    assert not thread.is_alive()

@@ -22,7 +22,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 from ppg_core.records import EventKind
 
@@ -195,6 +195,90 @@ class LiveView:
     def stop(self) -> None:
         with self._lock:
             self.viewer.stop()
+
+
+class SendsToRerun(Protocol):
+    """What :class:`HeldStream` passes on to: a ``rerun.RecordingStream``."""
+
+    def set_time(self, *args: Any, **kwargs: Any) -> None: ...
+    def reset_time(self) -> None: ...
+    def log(self, *args: Any, **kwargs: Any) -> None: ...
+    def send_columns(self, *args: Any, **kwargs: Any) -> None: ...
+    def flush(self, *, timeout_sec: float) -> None: ...
+    def disconnect(self) -> None: ...
+
+
+class HeldStream:
+    """A live stream that reaches the server in one burst per :meth:`release` instead of call by call.
+
+    Why: every arrival makes an open page redraw for about a second, and a page drawn in
+    software (a machine without a GPU) spends about 1.7 s of CPU on it, whatever arrived (one
+    scalar or a cloud; docs/benchmarks.md, "Viewer overhead"). The recorder sends points twice a
+    second during an update, scalars every 5 s and the robot a frame at a time, so the page drew
+    all the time and took a core from training. Held, an epoch arrives once, at its end.
+
+    What arrives, and in which order, is what was logged: each held ``log`` keeps the time its
+    thread had set (rerun's time is per thread and stream), and is sent under it again;
+    ``send_columns`` carries its own times. Thread-safe (the robot renderer logs from its own
+    thread). :meth:`flush` releases, then flushes the stream below.
+    """
+
+    def __init__(self, stream: SendsToRerun) -> None:
+        self.stream = stream
+        self._held: list[tuple[str, tuple[Any, ...], dict[str, Any], dict[str, dict[str, Any]]]] = []
+        self._holding = threading.Lock()
+        self._releasing = threading.Lock()
+        """One release at a time, so that two threads' releases cannot overtake each other."""
+        self._times = threading.local()
+
+    def _thread_times(self) -> dict[str, dict[str, Any]]:
+        if not hasattr(self._times, "of"):
+            self._times.of = {}
+        times: dict[str, dict[str, Any]] = self._times.of
+        return times
+
+    def set_time(self, timeline: str, **time: Any) -> None:
+        self._thread_times()[timeline] = time
+
+    def reset_time(self) -> None:
+        self._thread_times().clear()
+
+    def log(self, *args: Any, **kwargs: Any) -> None:
+        times = dict(self._thread_times())
+        with self._holding:
+            self._held.append(("log", args, kwargs, times))
+
+    def send_columns(self, *args: Any, **kwargs: Any) -> None:
+        with self._holding:
+            self._held.append(("send_columns", args, kwargs, {}))
+
+    @property
+    def holds(self) -> int:
+        """How many calls wait for the next release."""
+        return len(self._held)
+
+    def release(self) -> None:
+        """Send everything held, in the order it was logged (rerun's SDK sends it on its own thread)."""
+        with self._releasing:
+            with self._holding:
+                calls, self._held = self._held, []
+            for method, args, kwargs, times in calls:
+                if method == "log":
+                    self.stream.reset_time()
+                    for timeline, time in times.items():
+                        self.stream.set_time(timeline, **time)
+                    self.stream.log(*args, **kwargs)
+                else:
+                    self.stream.send_columns(*args, **kwargs)
+
+    def flush(self, *, timeout_sec: float) -> None:
+        self.release()
+        self.stream.flush(timeout_sec=timeout_sec)
+
+    def disconnect(self) -> None:
+        with self._holding:
+            self._held = []
+        self.stream.disconnect()
 
 
 class LiveStream(Protocol):

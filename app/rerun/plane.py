@@ -8,6 +8,8 @@ shapes come from :mod:`ppg_viz.plane_geometry`, as the viser views' do.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import rerun as rr
 
 from ppg_core.plane import PointClass
@@ -29,13 +31,16 @@ from ..plane_geometry import (
     y_tick_label,
 )
 
+if TYPE_CHECKING:
+    from .live import HeldStream
+
 TICK_HEIGHT = 0.012
 """Half-length of an A tick, in d units."""
 TICK_WIDTH = 0.06
 """Half-length of a d tick, in A-hat units."""
 
 
-def log_plane_frame(recording: rr.RecordingStream, *, root: str = "plane") -> None:
+def log_plane_frame(recording: rr.RecordingStream | HeldStream, *, root: str = "plane") -> None:
     """The class names and colours, the display transform, the axes and their tick labels (static).
 
     ``root`` is the plane's entity: ``plane`` in a run's recording, a run's own
@@ -67,7 +72,7 @@ def log_plane_frame(recording: rr.RecordingStream, *, root: str = "plane") -> No
     )
 
 
-def log_clip(recording: rr.RecordingStream, lines: PlaneLines, *, root: str = "plane") -> None:
+def log_clip(recording: rr.RecordingStream | HeldStream, lines: PlaneLines, *, root: str = "plane") -> None:
     """A run's clip lines and shaded regions under ``lines.rule``, the other rules' lines faintly (under ``root``)."""
     upper, lower = lines.lines(lines.rule)
     segments = clip_segments(upper, lower)

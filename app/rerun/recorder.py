@@ -38,10 +38,12 @@ from ..palette import AXIS_LINE, CLIP_LINE, KL_COLOURS, OBJECTIVE_COLOURS
 from ..plane_geometry import X_EXTENT, Y_EXTENT, PlaneLines
 from .blueprint import blueprint
 from .compact import CompactionError, compact_recording
-from .live import LIVE_HANG_SECS, flush_live_stream
+from .live import LIVE_HANG_SECS, HeldStream, flush_live_stream
 from .plane import log_clip, log_plane_frame
 
 P = ParamSpec("P")
+Stream = rr.RecordingStream | HeldStream
+"""The file's stream, or the live view's (held)."""
 SCHEMA_VERSION = 4
 APPLICATION_ID = "ppg_viz"
 
@@ -198,8 +200,8 @@ class RerunRecorder(BaseObserver):
         """A library's run adds scalars to each snapshot (:mod:`ppg_viz.api`): ``record -> {path: value}``."""
         self.recording: rr.RecordingStream | None = None
         """The file's stream."""
-        self.live_recording: rr.RecordingStream | None = None
-        """The live view's stream, while there is one."""
+        self.live_recording: HeldStream | None = None
+        """The live view's stream, while there is one: held, sent at each epoch's end and when the run pauses."""
         self._info: RunInfo | None = None
         self._live_sent = False
         """Whether the live stream delivered an epoch since it was (re-)opened."""
@@ -240,9 +242,9 @@ class RerunRecorder(BaseObserver):
             self.file_path = candidate
         self.recording = self._open(rr.FileSink(str(self.file_path)))
         if self.live_sink is not None:
-            self.live_recording = self._open(self.live_sink())
+            self.live_recording = self._open_live(self.live_sink())
         elif self.grpc_url is not None:
-            self.live_recording = self._open(rr.GrpcSink(self.grpc_url))
+            self.live_recording = self._open_live(rr.GrpcSink(self.grpc_url))
         if self.live is not None:
             threading.Thread(target=self._watch_live, name="live-stream-watchdog", daemon=True).start()
 
@@ -261,19 +263,38 @@ class RerunRecorder(BaseObserver):
                 freed = since
                 live.unblock()
 
-    def _open(self, sink: rr.FileSink | rr.GrpcSink, *, fixed_parts: bool = True) -> rr.RecordingStream:
-        """A stream of this run's recording to ``sink``, with the run's fixed parts sent (the
-        static annotation, axes, series styles and config) unless the server holds them already."""
+    def _open(self, sink: rr.FileSink | rr.GrpcSink) -> rr.RecordingStream:
+        """A stream of this run's recording to ``sink``, with the run's fixed parts sent."""
+        recording = self._stream(sink)
+        self._start(recording)
+        return recording
+
+    def _open_live(self, sink: rr.FileSink | rr.GrpcSink, *, fixed_parts: bool = True) -> HeldStream:
+        """The live view's stream: held, so that an open page draws once an epoch (:class:`HeldStream`),
+        its start sent at once; the fixed parts only where the server does not hold them already."""
+        recording = HeldStream(self._stream(sink))
+        self._start(recording, fixed_parts=fixed_parts)
+        recording.release()
+        return recording
+
+    def _stream(self, sink: rr.FileSink | rr.GrpcSink) -> rr.RecordingStream:
         info = self._info
         assert info is not None
         recording = rr.RecordingStream(APPLICATION_ID, recording_id=Path(info.run_dir).name)
         recording.set_sinks(sink, default_blueprint=blueprint(library_run=self.library_run))
         recording.send_recording_name(f"{info.algo} {info.env_id} seed {info.config.get('seed')}")
+        return recording
+
+    def _start(self, recording: Stream, *, fixed_parts: bool = True) -> None:
+        """The stream's time, and the run's fixed parts (the static annotation, axes, series
+        styles and config) unless ``fixed_parts`` is False."""
+        info = self._info
+        assert info is not None
         # The stream's time first: the static parts below ignore it, the clip lines take it.
         epoch = max(info.start_epoch, self._last_epoch)
         self._set_time(recording, update=self._last_update, epoch=epoch, iteration=0, env_steps=self._last_env_steps)
         if not fixed_parts:
-            return recording
+            return
         recording.log(
             "run/config", rr.TextDocument(config_markdown(info), media_type=rr.MediaType.MARKDOWN), static=True
         )
@@ -293,13 +314,12 @@ class RerunRecorder(BaseObserver):
             )
         assert self._settings is not None
         log_clip(recording, PlaneLines.of_settings(self._rule, self._settings))
-        return recording
 
-    def _streams(self) -> list[rr.RecordingStream]:
+    def _streams(self) -> list[Stream]:
         return [stream for stream in (self.recording, self.live_recording) if stream is not None]
 
     @staticmethod
-    def _set_time(recording: rr.RecordingStream, *, update: int, epoch: int, iteration: int, env_steps: int) -> None:
+    def _set_time(recording: Stream, *, update: int, epoch: int, iteration: int, env_steps: int) -> None:
         recording.set_time("update", sequence=update)
         recording.set_time("epoch", sequence=epoch)
         recording.set_time("iteration", sequence=iteration)
@@ -380,7 +400,7 @@ class RerunRecorder(BaseObserver):
         limits = [value for value in (self.budget.max_points, limit) if value is not None]
         return even_subsample(count, min(limits)) if limits else None
 
-    def _log_points(self, recording: rr.RecordingStream, records: list[IterationRecord], limit: int | None = None) -> None:
+    def _log_points(self, recording: Stream, records: list[IterationRecord], limit: int | None = None) -> None:
         # ppg-viz's own epochs share one batch; a library's minibatch loop has one per pass.
         first, start = records[0], 0
         for end in range(1, len(records) + 1):
@@ -390,7 +410,7 @@ class RerunRecorder(BaseObserver):
                     first, start = records[end], end
 
     def _log_points_of_batch(
-        self, recording: rr.RecordingStream, records: list[IterationRecord], limit: int | None = None
+        self, recording: Stream, records: list[IterationRecord], limit: int | None = None
     ) -> None:
         batch = records[0].batch
         chosen = self._subsample(batch.advantages.shape[0], limit)
@@ -513,13 +533,25 @@ class RerunRecorder(BaseObserver):
             # first stream, a restarted one from the run's files. Sent again, the plane's class
             # annotation is not found any more and the viewer draws rerun's default palette
             # (seen in Chromium after a 45 s stall, and on a page opened after it).
-            self.live_recording = self._open(rr.GrpcSink(url), fixed_parts=False)
+            self.live_recording = self._open_live(rr.GrpcSink(url), fixed_parts=False)
             self._episode_columns_epoch.pop(id(self.live_recording), None)
             self._live_sent = False
             return
         if not self._live_sent and self.live is not None:
             self._live_sent = True
             self.live.confirm()
+
+    @watched
+    def on_idle(self) -> None:
+        """The run went quiet (paused, or stepped one snapshot, or between an epoch's end and the
+        next roll-out's first snapshot): the snapshots still batched, and whatever the live
+        stream holds (robot frames too), go out now, so that a paused live view shows where
+        the run stands."""
+        if self.recording is None:
+            return
+        self._flush_snapshots()
+        if self.live_recording is not None and self.live_recording.holds:
+            self._flush_live()
 
     @watched
     def on_event(self, record: EventRecord) -> None:

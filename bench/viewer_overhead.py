@@ -51,7 +51,7 @@ def page_open(url: str | None) -> Iterator[None]:
             browser.close()
 
 
-def run(config: TrainConfig, *, live: bool, page: bool = False) -> float:
+def run(config: TrainConfig, *, live: bool, page: bool = False, skip_epochs: int = 1) -> float:
     with tempfile.TemporaryDirectory() as folder:
         run_dir = Path(folder) / "run"
         viewer = RerunWebViewer.start(grpc_port=19876, web_port=19090) if live else None
@@ -69,7 +69,7 @@ def run(config: TrainConfig, *, live: bool, page: bool = False) -> float:
             if viewer:
                 viewer.stop()
         with open(run_dir / "timing.csv") as handle:
-            rows = list(csv.DictReader(handle))[1:]
+            rows = list(csv.DictReader(handle))[skip_epochs:]
     return len(rows) * config.steps_per_epoch / sum(float(row["EpochSecs"]) for row in rows)
 
 
@@ -85,6 +85,9 @@ class Args:
     robot_frames: int = 100
     page: bool = False
     """Keep the live view's page open in headless Chromium during the "on" runs."""
+    skip_epochs: int = 1
+    """Epochs not counted at each run's start: the env workers' start-up, and with ``--page`` the
+    viewer's own (about 40 s here, drawing in software), which a long run pays once."""
 
 
 def main() -> None:
@@ -93,10 +96,11 @@ def main() -> None:
     config = TrainConfig(env=args.env, epochs=args.epochs, robot_every=args.robot_every, robot_frames=args.robot_frames)
     on, off = [], []
     for _ in range(args.rounds):
-        on.append(run(config, live=True, page=args.page))
-        off.append(run(config, live=False))
+        on.append(run(config, live=True, page=args.page, skip_epochs=args.skip_epochs))
+        off.append(run(config, live=False, skip_epochs=args.skip_epochs))
     print(
-        f"env {args.env}, {args.epochs} epochs per run, {args.rounds} rounds, robot clip every {args.robot_every} epochs"
+        f"env {args.env}, {args.epochs} epochs per run (the first {args.skip_epochs} not counted), {args.rounds} rounds, "
+        f"robot clip every {args.robot_every} epochs"
     )
     on_name = "live view + robot + page" if args.page else "live view + robot"
     print(f"{on_name:<24}: {statistics.fmean(on):7.0f} steps/s  (runs: {', '.join(f'{v:.0f}' for v in on)})")

@@ -49,6 +49,8 @@ bench: setup chromium $(RUN)/run.rrd
 	$(BIN)/python bench/grid_overhead.py --env HopperBulletEnv-v0 --epochs 5 --repeats 3
 	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 10 --rounds 2
 	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 6 --rounds 2 --robot-every 2
+	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 10 --rounds 2 --page --skip-epochs 4
+	$(BIN)/python bench/page_arrivals.py --rrd $(RUN)/run.rrd
 	$(BIN)/python bench/sb3_overhead.py --steps 20480 --rounds 3
 	$(BIN)/python bench/sb3_overhead.py --modes loss/epoch loss/step rollout/epoch rollout/step --rounds 3
 	$(BIN)/python bench/whatif.py

@@ -14,7 +14,7 @@ processes together, in % of one core, for each phase, and with nothing arriving.
 from __future__ import annotations
 
 import os
-import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import tyro
-from chromium import CHROMIUM_FLAGS
+from chromium import page_open
 
 from ppg_viz.rerun.blueprint import blueprint
 from ppg_viz.rerun.viewer import RerunWebViewer
@@ -89,11 +89,10 @@ class Args:
 
 
 def main() -> None:
-    from playwright.sync_api import sync_playwright
-
     args = tyro.cli(Args)
     if not args.rrd.is_file():
-        raise SystemExit(f"bench: no file {args.rrd}; give a run's run.rrd with --rrd")
+        print(f"bench: no file {args.rrd}; give a run's run.rrd with --rrd", file=sys.stderr)
+        raise SystemExit(2)
     viewer = RerunWebViewer.start(grpc_port=19876, web_port=19090)
     recording = rr.RecordingStream("ppg_viz", recording_id="bench-page-arrivals")
     recording.set_sinks(rr.GrpcSink(viewer.grpc_url), default_blueprint=blueprint())
@@ -118,9 +117,7 @@ def main() -> None:
         phases += [("an epoch at once", at_once), ("an epoch in 5 pieces", in_pieces)]
     results: dict[str, list[float]] = {}
     try:
-        with sync_playwright() as playwright:
-            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
-            browser.new_page(viewport={"width": 1600, "height": 900}).goto(viewer.url)
+        with page_open(viewer.url):
             time.sleep(args.settle_secs)
             for name, send in phases:
                 ticks, started = chromium_ticks(), time.monotonic()
@@ -132,7 +129,6 @@ def main() -> None:
                 busy = (chromium_ticks() - ticks) / CLOCK_TICKS / (time.monotonic() - started)
                 results.setdefault(name, []).append(100 * busy)
                 print(f"{name:<22}: Chromium {100 * busy:4.0f}% of a core", flush=True)
-            browser.close()
     finally:
         recording.disconnect()
         viewer.stop()

@@ -14,17 +14,14 @@ own, so with ``--page`` the ratio holds the browser's CPU as much as ours.
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import shutil
 import statistics
 import tempfile
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
-from chromium import CHROMIUM_FLAGS
+from chromium import page_open
 
 from ppg_core.config import TrainConfig
 from ppg_core.records import QueuedObserver
@@ -32,23 +29,6 @@ from ppg_core.trainer import Trainer
 from ppg_viz.rerun.recorder import RerunRecorder
 from ppg_viz.rerun.viewer import RerunWebViewer
 from ppg_viz.robot import RobotRenderer
-
-
-@contextlib.contextmanager
-def page_open(url: str | None) -> Iterator[None]:
-    """A headless Chromium with ``url`` open (and drawing) while the block runs; nothing if None."""
-    if url is None:
-        yield
-        return
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
-        try:
-            browser.new_page(viewport={"width": 1600, "height": 900}).goto(url)
-            yield
-        finally:
-            browser.close()
 
 
 def run(config: TrainConfig, *, live: bool, page: bool = False, skip_epochs: int = 1) -> float:

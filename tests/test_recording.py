@@ -6,7 +6,9 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +17,12 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from ppg_core.config import TrainConfig
+from ppg_core.control import Control
 from ppg_core.plane import classify_points, ppo_clip_lines
 from ppg_core.records import QueuedObserver
 from ppg_core.settings import KeepSchedule
 from ppg_core.trainer import Trainer
+from ppg_viz.rerun.live import HeldStream
 from ppg_viz.rerun.recorder import SCHEMA_VERSION, PlaneBudget, RerunRecorder
 from ppg_viz.rerun.rrd import check_rrd, read_run
 from ppg_viz.robot import RobotRenderer
@@ -171,10 +175,6 @@ def test_the_live_stream_sends_what_it_holds_at_once_each_call_at_its_own_thread
     """The live view's stream (HeldStream) sends nothing until it is released (an open page
     redraws once per arrival), then every call in order: each ``log`` at the time its own
     thread had set, as rerun itself would have sent it, and ``send_columns`` at its own times."""
-    import threading
-
-    from ppg_viz.rerun.live import HeldStream
-
     path = tmp_path / "live.rrd"
     stream = rr.RecordingStream("ppg_viz_test", recording_id="held")
     stream.set_sinks(rr.FileSink(str(path)))
@@ -207,8 +207,6 @@ def test_the_live_stream_sends_what_it_holds_at_once_each_call_at_its_own_thread
 
 def scalar_rows(path: Path) -> dict[str, list[tuple[int | None, int | None, float]]]:
     """Each scalar entity's rows in a file: (update, frame, value)."""
-    import warnings
-
     rows: dict[str, list[tuple[int | None, int | None, float]]] = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a file still open has no footer
@@ -230,10 +228,6 @@ def scalar_rows(path: Path) -> dict[str, list[tuple[int | None, int | None, floa
 def test_a_paused_run_s_step_reaches_the_live_view(tmp_path: Path) -> None:
     """The live stream goes out once an epoch; a run paused mid-epoch sends what it holds once it
     has been quiet a while (QueuedObserver's ``on_idle``), so the view shows the stepped snapshot."""
-    import threading
-
-    from ppg_core.control import Control
-
     run_dir, live_file = tmp_path / "run", tmp_path / "live.rrd"
     recorder = RerunRecorder(run_dir / "run.rrd", live_sink=lambda: rr.FileSink(str(live_file)))
     seen, control = Recorder(), Control(paused=True)

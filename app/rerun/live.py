@@ -197,15 +197,21 @@ class LiveView:
             self.viewer.stop()
 
 
-class SendsToRerun(Protocol):
+class LiveStream(Protocol):
+    """What :func:`flush_live_stream` needs of a live ``rerun.RecordingStream``."""
+
+    def flush(self, *, timeout_sec: float) -> None: ...
+
+    def disconnect(self) -> None: ...
+
+
+class SendsToRerun(LiveStream, Protocol):
     """What :class:`HeldStream` passes on to: a ``rerun.RecordingStream``."""
 
     def set_time(self, *args: Any, **kwargs: Any) -> None: ...
     def reset_time(self) -> None: ...
     def log(self, *args: Any, **kwargs: Any) -> None: ...
     def send_columns(self, *args: Any, **kwargs: Any) -> None: ...
-    def flush(self, *, timeout_sec: float) -> None: ...
-    def disconnect(self) -> None: ...
 
 
 class HeldStream:
@@ -279,14 +285,6 @@ class HeldStream:
         with self._holding:
             self._held = []
         self.stream.disconnect()
-
-
-class LiveStream(Protocol):
-    """What :func:`flush_live_stream` needs of a live ``rerun.RecordingStream``."""
-
-    def flush(self, *, timeout_sec: float) -> None: ...
-
-    def disconnect(self) -> None: ...
 
 
 class Recovers(Protocol):

@@ -81,6 +81,11 @@ def next_free_port(host: str, start: int, *, avoid: tuple[int, ...] = (), tries:
     raise ServeError(f"no free port in {start}..{start + tries - 1} on {host}: pass another --port")
 
 
+def url_host_of(host: str) -> str:
+    """The host a browser on this machine opens for a server bound to ``host`` (a wildcard bind is reached on loopback)."""
+    return "127.0.0.1" if host in ("0.0.0.0", "127.0.0.1", "localhost") else host
+
+
 def loopback_warning(host: str) -> str | None:
     if host in LOOPBACK:
         return None

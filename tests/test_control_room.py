@@ -6,6 +6,7 @@ import math
 import socket
 
 import numpy as np
+import pytest
 
 from ppg_core.config import TrainConfig
 from ppg_core.control import Control
@@ -29,6 +30,24 @@ def test_starts_on_a_free_port_and_frees_it_on_stop() -> None:
         finally:
             room.stop()
         assert wait_for_port_free("127.0.0.1", room.port)
+
+
+def test_a_port_taken_after_it_was_found_free_gives_the_port_viser_bound(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two ppg-viz started at once find the same port free; viser, losing the race, binds the
+    next one itself, and the room's address is that one (before: the other program's)."""
+    from ppg_viz.viser import pages
+
+    with socket.socket() as racer:
+        racer.bind(("127.0.0.1", 0))
+        racer.listen()
+        taken = racer.getsockname()[1]
+        monkeypatch.setattr(pages, "next_free_port", lambda host, start: taken)  # checked before the racer bound it
+        room = ControlRoom(Control(), port=taken)
+        try:
+            assert room.port > taken and not port_is_free("127.0.0.1", room.port)
+            assert room.url == f"http://127.0.0.1:{room.port}/"
+        finally:
+            room.stop()
 
 
 def test_bad_values_are_refused_with_a_message_and_never_queued() -> None:

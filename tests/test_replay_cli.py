@@ -71,6 +71,54 @@ def test_taken_port_moves_to_the_next_free_one() -> None:
         assert port_is_free("127.0.0.1", viewer.web_port), "the port is freed on stop"
 
 
+def test_two_viewers_started_at_once_on_the_same_ports_each_get_their_own(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two ppg-viz started at the same moment find the same ports free; the one that binds
+    second moves on to the next free ones, and each viewer is its own server. Before, the
+    second stopped with "could not serve the viewer's page: address already in use", or, when
+    only rerun's own bind lost the race, with "the rerun viewer did not start"."""
+    import threading
+
+    from ppg_viz.rerun import viewer as viewer_module
+
+    grpc_port, web_port = free_ports(2)
+    viewers: list[RerunWebViewer] = []
+    failures: list[Exception] = []
+
+    def start() -> None:
+        try:
+            viewers.append(RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port))
+        except Exception as error:  # collected, asserted on below
+            failures.append(error)
+
+    threads = [threading.Thread(target=start) for _ in range(2)]
+    try:
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=90)
+        assert not failures, failures
+        assert len({viewer.grpc_port for viewer in viewers}) == 2 and len({viewer.web_port for viewer in viewers}) == 2
+        assert all(viewer.process.poll() is None and viewer._listens() for viewer in viewers)
+    finally:
+        for viewer in viewers:
+            viewer.stop()
+
+    # rerun's own bind losing the race: another program binds the gRPC port just after it was found free.
+    with socket.socket() as racer:
+        racer.bind(("127.0.0.1", grpc_port))
+        racer.listen()
+        checked: list[int] = []
+        real_check = viewer_module.next_free_port
+
+        def checked_before_the_racer_bound(host: str, start: int, **keywords: object) -> int:
+            checked.append(start)
+            return start if len(checked) == 1 else real_check(host, start, **keywords)  # type: ignore[arg-type]
+
+        monkeypatch.setattr(viewer_module, "next_free_port", checked_before_the_racer_bound)
+        with RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port) as viewer:
+            assert viewer.grpc_port > grpc_port and viewer.process.poll() is None and viewer._listens()
+
+
 def test_binding_beyond_loopback_warns() -> None:
     assert loopback_warning("127.0.0.1") is None
     warning = loopback_warning("0.0.0.0")

@@ -8,6 +8,7 @@ address; the ``rerun`` CLI does, so we run it as a child process in its own proc
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import signal
@@ -15,12 +16,16 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.error
 import urllib.parse
+import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
-from ..serving import ServeError, next_free_port, open_in_browser, port_is_free
+import psutil
+
+from ..serving import ServeError, next_free_port, open_in_browser, port_is_free, url_host_of
 from .page import FILES_PATH, ViewerPage
 
 DEFAULT_GRPC_PORT = 9876
@@ -34,6 +39,18 @@ class ViewerError(ServeError):
     """The viewer could not start; the message says why and what to do."""
 
 
+class _PortTaken(Exception):
+    """A port found free was taken before this server bound it: start again above these."""
+
+    def __init__(self, grpc_port: int, web_port: int) -> None:
+        super().__init__(f"ports {grpc_port}/{web_port} taken")
+        self.grpc_port, self.web_port = grpc_port, web_port
+
+
+START_TRIES = 5
+"""Starts tried, each on the ports above the last, before the viewer gives up (:meth:`RerunWebViewer.start`)."""
+
+
 def rerun_executable() -> str:
     """The ``rerun`` console script next to this Python (the venv's), else on PATH."""
     beside = Path(sys.executable).with_name("rerun")
@@ -44,6 +61,9 @@ def rerun_executable() -> str:
         raise ViewerError("the rerun CLI is not installed: pip install rerun-sdk (make setup does)")
     return found
 
+
+_DIRECT = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+"""Asks this machine's servers directly, whatever proxy the environment names (``http_proxy``)."""
 
 _GUARD = """
 exec 3<&0 </dev/null
@@ -104,7 +124,7 @@ class RerunWebViewer:
 
     @property
     def _url_host(self) -> str:
-        return "127.0.0.1" if self.host in ("0.0.0.0", "127.0.0.1", "localhost") else self.host
+        return url_host_of(self.host)
 
     @classmethod
     def start(
@@ -122,16 +142,41 @@ class RerunWebViewer:
 
         ``files`` are loaded into the gRPC server (a live view's run so far: the stream goes on
         from there); ``page_files`` are served by the page for the viewer to fetch (a replay).
+        A port found free but taken before this server bound it (two ppg-viz started at once
+        pick the same free ports) is given up for the next ones, up to :data:`START_TRIES` times.
         """
+        grpc_from, web_from = grpc_port, web_port
+        for _ in range(START_TRIES):
+            try:
+                return cls._start_once(host, grpc_from, web_from, files, page_files, memory_limit, startup_timeout_secs)
+            except _PortTaken as taken:
+                grpc_from, web_from = taken.grpc_port + 1, taken.web_port + 1
+        raise ViewerError(
+            f"the ports the viewer picked from {grpc_port}/{web_port} up were taken by others as it started, "
+            f"{START_TRIES} times: pass other --port and --web-port"
+        )
+
+    @classmethod
+    def _start_once(
+        cls,
+        host: str,
+        grpc_port: int,
+        web_port: int,
+        files: list[Path] | None,
+        page_files: list[Path] | None,
+        memory_limit: str,
+        startup_timeout_secs: float,
+    ) -> RerunWebViewer:
         grpc_port = next_free_port(host, grpc_port)
         web_port = next_free_port(host, web_port, avoid=(grpc_port,))
         viewer_port = next_free_port(host, web_port + 100, avoid=(grpc_port,))
-        url_host = "127.0.0.1" if host in ("0.0.0.0", "127.0.0.1", "localhost") else host
         try:
             # By index and name (two runs' files are both run.rrd); the name keeps its .rrd, which the viewer reads.
             served = {f"{index}/{path.name}": path for index, path in enumerate(page_files or [])}
-            page = ViewerPage(host, web_port, url_host, viewer_port, served).start()
+            page = ViewerPage(host, web_port, url_host_of(host), viewer_port, served).start()
         except OSError as error:
+            if error.errno == errno.EADDRINUSE:
+                raise _PortTaken(grpc_port, web_port) from None
             raise ViewerError(f"could not serve the viewer's page on {host}:{web_port}: {error}") from None
         command = [
             rerun_executable(),
@@ -163,7 +208,7 @@ class RerunWebViewer:
         )
         try:
             viewer._wait_until_listening(startup_timeout_secs)
-        except ViewerError:
+        except (ViewerError, _PortTaken):
             viewer.stop()
             raise
         return viewer
@@ -173,13 +218,48 @@ class RerunWebViewer:
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
                 error = self.log_text().strip()
+                if "address already in use" in error.lower():  # rerun's words for EADDRINUSE, on any OS
+                    raise _PortTaken(self.grpc_port, self.web_port)
                 last = error.splitlines()[-1] if error else f"exit code {self.process.returncode}"
                 raise ViewerError(f"the rerun viewer did not start: {last}")
-            if not port_is_free(self.host, self.viewer_port) and not port_is_free(self.host, self.grpc_port):
+            if self._listens():
                 return
             time.sleep(0.1)
         self.stop()
         raise ViewerError(f"the rerun viewer did not listen within {timeout_secs:.0f} s")
+
+    def _listens(self) -> bool:
+        """Whether this server's own processes listen on its gRPC and page ports: another
+        program's server on them (one started at the same moment, that picked the same free
+        ports) does not count. Where the system does not say who listens, that they are taken."""
+        ports = {self.grpc_port, self.viewer_port}
+        try:
+            leader = psutil.Process(self.process.pid)
+            members = [leader, *leader.children(recursive=True)]
+            listening = set()
+            for member in members:
+                with contextlib.suppress(psutil.NoSuchProcess):
+                    listening |= {c.laddr.port for c in member.net_connections("tcp") if c.status == psutil.CONN_LISTEN}
+        except psutil.NoSuchProcess:
+            return False
+        except psutil.AccessDenied:
+            return not any(port_is_free(self.host, port) for port in ports)
+        return ports <= listening
+
+    def answers(self, timeout_secs: float = 2.0) -> bool:
+        """Whether the server's process answers a request for the viewer's page within
+        ``timeout_secs``. A server that takes no data on its gRPC port may still answer: rerun's
+        server waits for its slowest viewer (a page loading the run so far); a hung one (stopped,
+        deadlocked) answers nothing."""
+        if self.process.poll() is not None:
+            return False
+        try:
+            with _DIRECT.open(f"http://{self._url_host}:{self.viewer_port}/", timeout=timeout_secs):
+                return True
+        except urllib.error.HTTPError:
+            return True  # it answered, if not with the page
+        except (OSError, ValueError):
+            return False
 
     def open_browser(self) -> bool:
         return open_in_browser(self.url)

@@ -7,7 +7,7 @@ import io
 
 import viser
 
-from ..serving import next_free_port
+from ..serving import next_free_port, url_host_of
 
 
 def start_server(host: str, port: int, label: str) -> tuple[viser.ViserServer, int]:
@@ -18,7 +18,9 @@ def start_server(host: str, port: int, label: str) -> tuple[viser.ViserServer, i
     port = next_free_port(host, port)
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
-    return server, port
+    # viser binds the next port itself when this one was taken since it was found free (two
+    # ppg-viz started at once): the port is the one it bound.
+    return server, server.get_port()
 
 
 def stop_server(server: viser.ViserServer) -> None:
@@ -28,7 +30,7 @@ def stop_server(server: viser.ViserServer) -> None:
 
 def page_url(host: str, port: int) -> str:
     """The address to open: a wildcard bind is reached on loopback."""
-    return f"http://{'127.0.0.1' if host in ('0.0.0.0', 'localhost') else host}:{port}/"
+    return f"http://{url_host_of(host)}:{port}/"
 
 
 class ViserPage:

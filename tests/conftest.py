@@ -2,7 +2,9 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import subprocess
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -106,3 +108,19 @@ def port_flags(*flags: str) -> list[str]:
     """Each flag followed by a port free now: ``port_flags("--port", "--web-port")`` gives
     ``["--port", "41233", "--web-port", "40117"]``."""
     return [item for flag, port in zip(flags, free_ports(len(flags)), strict=True) for item in (flag, str(port))]
+
+
+def save_what_the_server_holds(grpc_url: str, save_to: Path) -> subprocess.Popen[bytes]:
+    """A real client of a rerun server, ``rerun --save FILE URL``, that writes to ``save_to``
+    what the server sends a newly connected viewer, as it arrives; kill its process group when
+    done. rerun opens a gRPC server of its own too, on 0.0.0.0:9876 unless told otherwise, and
+    saves nothing when that port is taken (a CI machine's other rerun, seen): so it gets a free
+    port on 127.0.0.1."""
+    from ppg_viz.rerun.viewer import rerun_executable
+
+    return subprocess.Popen(
+        [rerun_executable(), "--save", str(save_to), *port_flags("--port"), "--bind", "127.0.0.1", grpc_url],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )

@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import port_flags
+from .conftest import port_flags, save_what_the_server_holds
 
 FAST = [
     "--env",
@@ -166,14 +167,8 @@ def epochs_on_server(grpc_url: str, save_to: Path, last_epoch: int, timeout_secs
     """The epochs a rerun server holds, read by a real client of it (``rerun --save FILE URL``
     saves what the server sends a newly connected viewer): waits until ``last_epoch`` came."""
     from ppg_viz.rerun.rrd import RrdError, read_run
-    from ppg_viz.rerun.viewer import rerun_executable
 
-    client = subprocess.Popen(
-        [rerun_executable(), "--save", str(save_to), grpc_url],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
+    client = save_what_the_server_holds(grpc_url, save_to)
     seen: set[int] = set()
     try:
         deadline = time.monotonic() + timeout_secs
@@ -405,7 +400,7 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
     the fixed parts sent again, rerun drew them in its default palette)."""
     from playwright.sync_api import sync_playwright
 
-    from tests.test_browser import CHROMIUM_FLAGS, URL
+    from tests.test_browser import CHROMIUM_FLAGS, PAGE_TIMEOUT_MS, URL
 
     fast = list(FAST)
     fast[fast.index("--num-workers") + 1] = "1"
@@ -418,7 +413,9 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
         url = URL.search(stdout.read_text()).group(1)  # type: ignore[union-attr]
         with sync_playwright() as playwright:
             browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
+            # Two software-drawn pages, one loading the whole run: a screenshot took over 30 s once.
             page = browser.new_page(viewport={"width": 1600, "height": 900})
+            page.set_default_timeout(PAGE_TIMEOUT_MS)
             page.goto(url)
             page.wait_for_selector("canvas", timeout=180_000)
             before = class_colours(page, tmp_path / "before.png")
@@ -427,7 +424,11 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
             os.kill(process.pid, signal.SIGCONT)
             wait_until(lambda: "live view re-connected" in stderr.read_text(), "the re-connection", process, 120)
             after = class_colours(page, tmp_path / "after.png")
+            # Closed first: two software-drawn pages beside training, one loading the whole run,
+            # left the late one's canvas drawing for the whole 180 s wait (2 failures in 3).
+            page.close()
             late = browser.new_page(viewport={"width": 1600, "height": 900})
+            late.set_default_timeout(PAGE_TIMEOUT_MS)
             late.goto(url)
             late.wait_for_selector("canvas", timeout=180_000)
             opened_after = class_colours(late, tmp_path / "opened_after.png")
@@ -481,3 +482,189 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
     for name, seen in (("before", before), ("after the restart", after)):
         assert all(count >= 20 for count in seen.values()), f"{name}: pixels per class colour {seen}"
     assert note == 0, "the page says its server does not answer, though the restarted one does"
+
+
+def a_viewer_that_reads_nothing(grpc_port: int) -> socket.socket:
+    """A client of the server's stream that never reads it: rerun's server sends each viewer the
+    run so far and then what arrives, and while one is a full queue behind it takes no more
+    data, as it does for a page that loads a long run in software. grpc-web over HTTP/1.1 (the
+    server accepts it for browsers), with a small receive buffer so the kernel holds little."""
+    reader = socket.socket()
+    reader.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    reader.connect(("127.0.0.1", grpc_port))
+    reader.sendall(
+        b"POST /rerun.sdk_comms.v1alpha1.MessageProxyService/ReadMessages HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+        b"Content-Type: application/grpc-web+proto\r\nX-Grpc-Web: 1\r\nContent-Length: 5\r\n\r\n\x00\x00\x00\x00\x00"
+    )  # an empty ReadMessagesRequest, framed as gRPC frames a message
+    reader.settimeout(30)
+    answer = b""
+    while b"\r\n\r\n" not in answer:  # the server answers once it has subscribed this viewer
+        answer += reader.recv(1)
+    assert answer.startswith(b"HTTP/1.1 200"), answer
+    return reader
+
+
+def log_a_round(stream, round_: int) -> None:  # type: ignore[no-untyped-def]
+    """1000 messages of 8 kB (one row a chunk). How many rounds a server held back by a viewer
+    that reads nothing takes before it takes no more depends on the machine's socket buffers
+    and HTTP/2 windows (4 were enough here alone, not beside another test)."""
+    import numpy as np
+    import rerun as rr
+
+    points = rr.Points2D(np.zeros((1000, 2), np.float32))
+    for step in range(round_ * 1000, (round_ + 1) * 1000):
+        stream.set_time("step", sequence=step)
+        stream.log("points", points)
+
+
+def flood_until_held_back(grpc_url: str):  # type: ignore[no-untyped-def]
+    """A stream of its own that logs rounds to the server at ``grpc_url`` until a flush times
+    out: a viewer that reads nothing holds it back from then on. Returns the stream (keep it
+    open: dropping it may wait for the server)."""
+    import rerun as rr
+
+    flood = rr.RecordingStream("ppg-viz-test", batcher_config=rr.ChunkBatcherConfig(flush_num_rows=1))
+    flood.set_sinks(rr.GrpcSink(grpc_url))
+    for round_ in range(40):  # past the server's queue of 1024 and the buffers
+        log_a_round(flood, round_)
+        try:
+            flood.flush(timeout_sec=2.0)
+        except RuntimeError as error:
+            assert "timed out" in str(error), error
+            return flood
+    raise AssertionError("the server took 40 rounds: no viewer holds it back")
+
+
+def test_a_rerun_server_held_back_by_a_viewer_is_waited_for_and_a_stopped_one_is_not(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A flush that times out while the server answers keeps the stream (restarted, every open
+    page would load the whole run again and hold the new server back the same way); what it
+    held arrives once the slow viewer is gone. A server that answers nothing (stopped) is not
+    waited for, nor one held back longer than the limit."""
+    import rerun as rr
+
+    from ppg_viz.rerun import live as live_module
+    from ppg_viz.rerun.live import LiveView, StreamBehind, flush_live_stream
+    from ppg_viz.rerun.viewer import RerunWebViewer
+
+    monkeypatch.setattr(live_module, "LIVE_FLUSH_SECS", 3.0)
+    grpc, web = (int(port) for port in port_flags("--port", "--web-port")[1::2])
+    live = LiveView(RerunWebViewer.start(grpc_port=grpc, web_port=web), tmp_path / "run.rrd")
+    server = live.viewer.process.pid
+    try:
+        reader = a_viewer_that_reads_nothing(grpc)
+        stream = rr.RecordingStream("ppg-viz-test", batcher_config=rr.ChunkBatcherConfig(flush_num_rows=1))
+        stream.set_sinks(rr.GrpcSink(live.grpc_url))
+        outcomes: list[object] = []
+        for round_ in range(40):  # until the server takes no more: past its queue of 1024 and the buffers
+            log_a_round(stream, round_)
+            outcomes.append(flush_live_stream(stream, live))
+            if outcomes[-1] is not None:
+                break
+        assert isinstance(outcomes[-1], StreamBehind), f"{outcomes}: the server took it all, or was not waited for"
+        assert live.viewer.process.pid == server and live.recoveries == 0, "waited for, not restarted"
+        reader.close()
+        assert flush_live_stream(stream, live) is None, "what the stream held went once the viewer left"
+        live.confirm()
+
+        group = subprocess.run(["pgrep", "-g", str(server)], capture_output=True, text=True).stdout.split()
+        native = [int(pid) for pid in group if "rerun_cli" in command_line(int(pid))]
+        assert native, "the native rerun server under its console script"
+        for pid in native:
+            os.kill(pid, signal.SIGSTOP)  # hung: it answers nothing
+        try:
+            assert not live.held_back()
+        finally:
+            for pid in native:
+                os.kill(pid, signal.SIGCONT)
+        assert live.held_back(), "running again, it answers"
+        monkeypatch.setattr(live_module, "LIVE_BEHIND_LIMIT_SECS", 0.0)
+        assert not live.held_back(), "held back longer than the limit: restarted"
+        stream.disconnect()
+    finally:
+        live.stop()
+
+
+def test_a_grid_whose_rerun_server_is_held_back_ends_within_a_flush_s_time(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The grid's view ends with a flush of its live stream and rerun's ``disconnect``, which
+    waits for as long as the server takes no data, even after a flush that went through: with a
+    page holding the server back, the grid's end waits a flush's time at most, and grid.rrd has
+    every look."""
+    from ppg_viz.experiments import grid_live
+    from ppg_viz.experiments.grid_live import GridView
+    from ppg_viz.rerun import live as live_module
+    from ppg_viz.rerun.live import LiveView
+    from ppg_viz.rerun.viewer import RerunWebViewer
+
+    from .test_grid_live import ENV, grid_rrd_contents, one_running_run, progress_row
+
+    for module in (live_module, grid_live):
+        monkeypatch.setattr(module, "LIVE_FLUSH_SECS", 2.0)
+    grid_dir, spec, key, progress, manifest = one_running_run(tmp_path)
+    grpc, web = (int(port) for port in port_flags("--port", "--web-port")[1::2])
+    live = LiveView(RerunWebViewer.start(grpc_port=grpc, web_port=web), grid_dir / "grid.rrd")
+    view = GridView(grid_dir, spec.run_keys(), live=live)
+    reader = a_viewer_that_reads_nothing(grpc)
+    try:
+        view.update(manifest, {key.name: 1})
+        _flood = flood_until_held_back(live.grpc_url)  # open to the test's end: dropped, it waits for the server
+        with open(progress, "a") as handle:
+            handle.write(progress_row(1))
+        view.update(manifest, {key.name: 1})
+        started = time.monotonic()
+        view.close()
+        took = time.monotonic() - started
+        assert took < 2.0 + 2.0 + 5.0, f"the grid's end took {took:.1f} s: it waited on the held-back server"
+        assert view.live_recording is None and live.recoveries == 0
+        rows = grid_rrd_contents(grid_dir / "grid.rrd")[f"runs/{ENV}/ppo/s1/return"]
+        assert [row["epoch"] for row in rows if "value" in row] == [0, 1], "grid.rrd has every look"
+        said = [line for line in capsys.readouterr().err.splitlines() if "grid's end" in line]
+        assert len(said) <= 1 and all(line.startswith("ppg-viz: ") for line in said)
+    finally:
+        reader.close()
+        live.stop()
+
+
+def test_a_run_whose_rerun_server_is_held_back_ends_on_time_and_closes_run_rrd(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """rerun's ``disconnect`` waits for as long as the server takes no data: a run ending while
+    a page holds its server back must not wait on it (before, the recorder's end stayed in it and
+    the run's end waited 30 s and then 5 minutes for it, run.rrd neither closed nor compacted)."""
+    import threading
+
+    from ppg_core.config import TrainConfig
+    from ppg_core.records import QueuedObserver
+    from ppg_core.trainer import Trainer
+    from ppg_viz.rerun import live as live_module
+    from ppg_viz.rerun.live import LiveView
+    from ppg_viz.rerun.recorder import RerunRecorder
+    from ppg_viz.rerun.rrd import check_rrd
+    from ppg_viz.rerun.viewer import RerunWebViewer
+
+    monkeypatch.setattr(live_module, "LIVE_FLUSH_SECS", 2.0)
+    grpc, web = (int(port) for port in port_flags("--port", "--web-port")[1::2])
+    run_dir = tmp_path / "run"
+    live = LiveView(RerunWebViewer.start(grpc_port=grpc, web_port=web), run_dir / "run.rrd")
+    reader = a_viewer_that_reads_nothing(grpc)
+    try:
+        _flood = flood_until_held_back(live.grpc_url)  # open to the test's end: dropped, it waits for the server
+        recorder = RerunRecorder(run_dir / "run.rrd", live=live)
+        config = TrainConfig(env="InvertedPendulumBulletEnv-v0", epochs=2, steps_per_epoch=200, num_envs=2,
+                             num_workers=1, max_iterations=3, value_iterations=2, robot_every=0)  # fmt: skip
+        trainer = Trainer(config, run_dir=run_dir, observers=[QueuedObserver(recorder)])
+        thread = threading.Thread(target=trainer.run)
+        started = time.monotonic()
+        thread.start()
+        thread.join(timeout=120)
+        assert not thread.is_alive(), "the run's end waited on the held-back live stream"
+        assert time.monotonic() - started < 60
+        assert recorder.recording is None, "the recorder's end did not get to close run.rrd"
+        assert not check_rrd(run_dir / "run.rrd").truncated
+        assert live.recoveries == 0 and live.viewer.process.poll() is None, "held back: waited for, not restarted"
+    finally:
+        reader.close()
+        live.stop()

@@ -18,7 +18,7 @@ from PIL import Image
 
 from ppg_viz.experiments.grid_live import ProgressTail
 
-from .conftest import free_ports
+from .conftest import free_ports, save_what_the_server_holds
 
 ENV = "HopperBulletEnv-v0"
 HEADER = "Epoch,AverageEpRet,TotalEnvInteracts,Entropy,KL\n"
@@ -234,14 +234,10 @@ def test_a_tiny_grid_is_watched_live_in_chromium_and_grid_rrd_is_the_same(tmp_pa
     assert f"| {ENV}/ppg/s1 | done | 1 | 2 |" in status
 
 
-def test_the_grid_view_outlives_its_rerun_server(tmp_path: Path) -> None:
-    """The live view's server is killed mid-grid: the next look restarts it on the same ports with
-    grid.rrd so far, says so in grid/events, and goes on; the file never missed a row."""
+def one_running_run(tmp_path: Path):  # type: ignore[no-untyped-def]
+    """A one-run grid folder whose run has written epoch 0: (grid_dir, spec, key, progress.csv, manifest)."""
     from ppg_core.config import TrainConfig
-    from ppg_viz.experiments.grid_live import GridView
     from ppg_viz.experiments.manifest import GridSpec, Manifest, shared_train_fields
-    from ppg_viz.rerun.live import LiveView
-    from ppg_viz.rerun.viewer import RerunWebViewer
 
     grid_dir = tmp_path / "grid"
     spec = GridSpec((ENV,), ("ppo",), (1,), shared_train_fields(TrainConfig()))
@@ -249,10 +245,21 @@ def test_the_grid_view_outlives_its_rerun_server(tmp_path: Path) -> None:
     key.run_dir(grid_dir).mkdir(parents=True)
     progress = key.run_dir(grid_dir) / "progress.csv"
     progress.write_text(HEADER + progress_row(0))
-    grpc_port, web_port = free_ports(2)
-    live = LiveView(RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port), grid_dir / "grid.rrd")
     manifest = Manifest.new(spec)
     manifest.runs[key.name].state = "running"
+    return grid_dir, spec, key, progress, manifest
+
+
+def test_the_grid_view_outlives_its_rerun_server(tmp_path: Path) -> None:
+    """The live view's server is killed mid-grid: the next look restarts it on the same ports with
+    grid.rrd so far, says so in grid/events, and goes on; the file never missed a row."""
+    from ppg_viz.experiments.grid_live import GridView
+    from ppg_viz.rerun.live import LiveView
+    from ppg_viz.rerun.viewer import RerunWebViewer
+
+    grid_dir, spec, key, progress, manifest = one_running_run(tmp_path)
+    grpc_port, web_port = free_ports(2)
+    live = LiveView(RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port), grid_dir / "grid.rrd")
     view = GridView(grid_dir, spec.run_keys(), live=live)
     try:
         view.update(manifest, {key.name: 1})
@@ -276,3 +283,50 @@ def test_the_grid_view_outlives_its_rerun_server(tmp_path: Path) -> None:
     contents = grid_rrd_contents(grid_dir / "grid.rrd")
     assert [row["epoch"] for row in contents[f"runs/{ENV}/ppo/s1/return"] if "value" in row] == [0, 1, 2]
     assert any("[live_view_lost]" in row["text"] and "restarted it" in row["text"] for row in contents["grid/events"])
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # read while written, as a viewer would
+def test_the_grid_s_live_view_gets_its_looks_at_most_every_live_every_secs_and_grid_rrd_every_look(
+    tmp_path: Path,
+) -> None:
+    """Each arrival makes an open page redraw (in software, over a second of CPU), so the live
+    stream holds what the 2 s looks find and sends it once per live_every_secs; grid.rrd is
+    flushed at every look, and the view's end sends what is held. What the server holds is read
+    back by a real client of it (``rerun --save FILE URL``)."""
+    from ppg_viz.experiments.grid_live import GridView
+    from ppg_viz.rerun.live import LiveView
+    from ppg_viz.rerun.viewer import RerunWebViewer
+
+    grid_dir, spec, key, progress, manifest = one_running_run(tmp_path)
+    grpc_port, web_port = free_ports(2)
+    live = LiveView(RerunWebViewer.start(grpc_port=grpc_port, web_port=web_port), grid_dir / "grid.rrd")
+    view = GridView(grid_dir, spec.run_keys(), live=live, live_every_secs=3600.0)
+    returns = lambda path: [row["epoch"] for row in grid_rrd_contents(path)[f"runs/{ENV}/ppo/s1/return"] if "value" in row]  # noqa: E731
+    try:
+        view.update(manifest, {key.name: 1})  # the first look goes at once
+        assert view.live_recording is not None and view.live_recording.holds == 0
+        for epoch in (1, 2):
+            with open(progress, "a") as handle:
+                handle.write(progress_row(epoch))
+            view.update(manifest, {key.name: 1})
+        assert view.live_recording.holds > 0, "looks within live_every_secs of the last arrival are held"
+        assert returns(grid_dir / "grid.rrd") == [0, 1, 2], "grid.rrd has every look at once"
+        view.close()
+        assert view.live_recording is None
+        saved = tmp_path / "server.rrd"
+        client = save_what_the_server_holds(live.grpc_url, saved)
+        try:
+            deadline, seen = time.monotonic() + 60, []
+            while seen != [0, 1, 2] and time.monotonic() < deadline:
+                time.sleep(0.5)
+                try:
+                    seen = returns(saved)
+                except (OSError, KeyError, ValueError):
+                    continue
+        finally:
+            os.killpg(client.pid, signal.SIGKILL)
+            client.wait()
+        assert seen == [0, 1, 2], "the view's end sent what the live stream held"
+    finally:
+        view.close()
+        live.stop()

@@ -80,6 +80,10 @@ class GridCommand:
     """The live view's rerun gRPC port (the next free one above it if taken)."""
     web_port: int = 9090
     """The live view's web page port (the next free one above it if taken)."""
+    live_every_secs: float | None = None
+    """The least seconds between the live view's updates (default: every 2 s look; GRID_DIR/grid.rrd gets every
+    look). Each update makes an open page redraw, seconds of CPU where the browser draws in software (no GPU):
+    30 halves what such a page costs."""
     train: tyro.conf.OmitArgPrefixes[RunFlags] = field(default_factory=RunFlags)
 
     def run(self) -> int:
@@ -106,6 +110,8 @@ def grid_spec(command: GridCommand) -> GridSpec:
             raise GridInputError(f"{flag} must be a TCP port, 1 to 65535, got {port}")
     if command.serve.serve_secs is not None and command.serve.serve_secs < 0:
         raise GridInputError(f"--serve-secs must be >= 0, got {command.serve.serve_secs:g}")
+    if command.live_every_secs is not None and not command.live_every_secs >= 0:
+        raise GridInputError(f"--live-every-secs must be >= 0, got {command.live_every_secs:g}")
     spec = GridSpec(tuple(command.envs), tuple(command.algos), seeds, shared_train_fields(command.train))
     for key in spec.run_keys():
         try:
@@ -155,7 +161,7 @@ def grid(command: GridCommand) -> int:
     import ray
 
     from .grid import ProgressPrinter, check_address, check_shared_storage, connect_ray, run_grid
-    from .grid_live import GRID_RRD, GridView
+    from .grid_live import GRID_RRD, LIVE_EVERY_SECS, GridView
 
     try:
         spec = grid_spec(command)
@@ -199,7 +205,8 @@ def grid(command: GridCommand) -> int:
             f"grid {command.out}: {len(spec.run_keys()) - len(todo)} run(s) done, {len(todo)} to run, {cpus_per_run} CPU(s) each",
             flush=True,
         )
-        view = GridView(command.out, spec.run_keys(), live=live)
+        every = LIVE_EVERY_SECS if command.live_every_secs is None else command.live_every_secs
+        view = GridView(command.out, spec.run_keys(), live=live, live_every_secs=every)
         if live is not None:
             moved = (live.viewer.grpc_port, live.viewer.web_port) != (command.port, command.web_port)
             announce(

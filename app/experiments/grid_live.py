@@ -10,7 +10,9 @@ each time the driver reads the folders for its progress line (every
 rows a run appended to its progress.csv since the last look (:class:`ProgressTail`) and its
 ``plane_latest.npz`` (:mod:`ppg_viz.experiments.grid_plane`) when that changed. So the view
 works alike on a local Ray and across a cluster, and a run never waits on it: a task's only
-extra work is the small plane file it writes once per epoch.
+extra work is the small plane file it writes once per epoch. grid.rrd gets every look at
+once; the live stream gets every look too, or (``--live-every-secs``) holds them and sends
+them together at most that often.
 
 Entities (the layout of :mod:`ppg_viz.experiments.grid_recording`, shared with the report's
 ``report/grid.rrd``), on the timelines ``env_steps`` and ``epoch``:
@@ -61,12 +63,20 @@ import rerun as rr
 
 from ppg_core.records import EventKind
 
-from ..rerun.live import LiveView, flush_live_stream
+from ..rerun.live import (
+    LIVE_FLUSH_SECS,
+    HeldStream,
+    LiveView,
+    StreamBehind,
+    drop_live_stream,
+    flush_live_stream,
+)
 from .grid_plane import PLANE_FILE, LatestPlane, read_plane_file
 from .grid_recording import (
     EVENTS_PATH,
     METRICS,
     STATUS_PATH,
+    Stream,
     grid_blueprint,
     log_plane_label,
     log_run_plane,
@@ -81,6 +91,12 @@ GRID_RRD = "grid.rrd"
 PLANES_PER_TICK = 2
 """Planes of running runs logged per look at the folders (every 2 s): at most about 10 KB a
 second, 36 MB an hour, whatever the grid's size."""
+LIVE_EVERY_SECS = 0.0
+"""The least seconds between the live view's arrivals; 0: every look (grid.rrd gets every
+look whatever this is, and a run's retry or failure goes at once). Each arrival makes an open
+page redraw: drawn in software (a machine without a GPU), the grid's page spends about 5 s
+at 1.7 cores on one, so a page fed at every look takes about a core; every 30 s, about half
+of one (docs/benchmarks.md, "Grid page")."""
 STATUS_EVERY_SECS = 30.0
 """How often ``grid/status`` is re-sent for its epoch counts alone (a state change re-sends it at once)."""
 APPLICATION_ID = "ppg_viz"
@@ -211,9 +227,15 @@ class GridView:
     grid_dir: Path
     keys: list[RunKey]
     live: LiveView | None = None
+    live_every_secs: float = LIVE_EVERY_SECS
+    """At most one arrival at the live view this often (:data:`LIVE_EVERY_SECS`; 0: every look)."""
     runs: dict[RunKey, RunView] = field(init=False)
     file_recording: rr.RecordingStream = field(init=False)
-    live_recording: rr.RecordingStream | None = field(init=False, default=None)
+    live_recording: HeldStream | None = field(init=False, default=None)
+    """The live view's stream: held between releases (:class:`ppg_viz.rerun.live.HeldStream`)."""
+    _live_sent_at: float = field(init=False, default=-float("inf"))
+    _live_behind: bool = field(init=False, default=False)
+    """Whether the live stream's last flush timed out with its server held back (:class:`StreamBehind`)."""
     _status_sent: str = field(init=False, default="")
     _status_states: tuple[str, ...] = field(init=False, default=())
     _status_sent_at: float = field(init=False, default=-float("inf"))
@@ -231,7 +253,7 @@ class GridView:
         self.file_recording = self._open(rr.FileSink(str(self.grid_dir / GRID_RRD)))
         if self.live is not None:
             self.live.say = self._say_live
-            self.live_recording = self._open(rr.GrpcSink(self.live.grpc_url))
+            self.live_recording = self._open_live(self.live.grpc_url)
 
     def _open(self, sink: rr.FileSink | rr.GrpcSink, *, fixed_parts: bool = True) -> rr.RecordingStream:
         """A stream of the grid's recording to ``sink``, with every run's fixed parts unless the
@@ -244,7 +266,11 @@ class GridView:
                 log_run_styles(recording, key)
         return recording
 
-    def _streams(self) -> list[rr.RecordingStream]:
+    def _open_live(self, grpc_url: str, *, fixed_parts: bool = True) -> HeldStream:
+        """The live view's stream, its start sent at once, the rest held until :meth:`_flush` releases it."""
+        return HeldStream(self._open(rr.GrpcSink(grpc_url), fixed_parts=fixed_parts))
+
+    def _streams(self) -> list[Stream]:
         return [stream for stream in (self.file_recording, self.live_recording) if stream is not None]
 
     # ---- what the driver tells ----------------------------------------------------------
@@ -266,7 +292,7 @@ class GridView:
         for run in ended + running[:PLANES_PER_TICK]:
             self._send_plane(run)
         self._send_status(manifest)
-        self._flush()
+        self._flush(live=time.monotonic() - self._live_sent_at >= self.live_every_secs)
 
     @never_stops_the_grid
     def event(self, key: RunKey, kind: str, line: str, *, attempt: int) -> None:
@@ -284,6 +310,8 @@ class GridView:
         if kind in ("retry", "failed") and run.plane_shown is not None:
             run.state = "queued" if kind == "retry" else "failed"
             self._send_label(run)
+        if kind in ("retry", "failed"):
+            self._flush()
 
     @never_stops_the_grid
     def close(self) -> None:
@@ -293,8 +321,18 @@ class GridView:
             if self._plane_changed(run):
                 self._send_plane(run)
         self._flush()
-        for stream in self._streams():
-            stream.disconnect()
+        self.file_recording.disconnect()
+        if self.live_recording is not None:
+            # What the last flush sent is the server's; rerun's disconnect may still wait for it
+            # to take it all, so the grid's end waits a flush's time at most (none when held back).
+            wait_secs = 0.0 if self._live_behind else LIVE_FLUSH_SECS
+            if not drop_live_stream(self.live_recording, wait_secs=wait_secs):
+                print(
+                    "ppg-viz: the live view's server was taking no data at the grid's end, so its page may "
+                    f"miss the last looks; {GRID_RRD} has them all",
+                    file=sys.stderr,
+                    flush=True,
+                )
         self.live_recording = None
 
     # ---- sending ------------------------------------------------------------------------
@@ -367,17 +405,22 @@ class GridView:
 
     # ---- the live stream ----------------------------------------------------------------
 
-    def _flush(self) -> None:
-        """Flush the file, then the live stream; a live stream that broke is recovered as a
-        training run's is (:meth:`ppg_viz.rerun.live.LiveView.recover`), or given up."""
+    def _flush(self, *, live: bool = True) -> None:
+        """Flush the file, then (``live``) release and flush the live stream; a live stream that
+        broke is recovered as a training run's is (:meth:`ppg_viz.rerun.live.LiveView.recover`),
+        or given up."""
         self.file_recording.flush()
-        if self.live_recording is None or self.live is None:
+        if not live or self.live_recording is None or self.live is None:
             return
+        self._live_sent_at = time.monotonic()
         broke = flush_live_stream(self.live_recording, self.live)
+        self._live_behind = isinstance(broke, StreamBehind)
         if broke is None:
             self.live.confirm()
             return
-        self.live_recording = None if broke.url is None else self._open(rr.GrpcSink(broke.url), fixed_parts=False)
+        if isinstance(broke, StreamBehind):  # a page catching up holds the server back: kept
+            return
+        self.live_recording = None if broke.url is None else self._open_live(broke.url, fixed_parts=False)
 
     def _say_live(self, kind: EventKind, message: str) -> None:
         """A loss or recovery of the live view (LiveView prints its line itself): into the grid's events."""

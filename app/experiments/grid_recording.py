@@ -27,9 +27,13 @@ from ppg_core.algorithms import algorithm
 from ..palette import AXIS_LINE
 from ..plane_geometry import X_EXTENT, Y_EXTENT, PlaneLines
 from ..rerun.blueprint import plane_bounds
+from ..rerun.live import HeldStream
 from ..rerun.plane import log_clip, log_plane_frame
 from .grid_plane import LatestPlane
 from .manifest import RunKey
+
+Stream = rr.RecordingStream | HeldStream
+"""What the layout is logged to: a file's stream, or the grid's held live stream."""
 
 METRICS: dict[str, str] = {"return": "AverageEpRet", "entropy": "Entropy", "kl": "KL"}
 """Entity name -> progress.csv column: the average training return, the policy's entropy, k1 KL."""
@@ -109,7 +113,7 @@ def grid_blueprint(keys: list[RunKey]) -> rrb.Blueprint:
     )
 
 
-def log_run_styles(recording: rr.RecordingStream, key: RunKey, *, plane_frame: bool = True) -> None:
+def log_run_styles(recording: Stream, key: RunKey, *, plane_frame: bool = True) -> None:
     """A run's fixed parts (static): its curves' colour and name, and (``plane_frame``) its plane's
     annotation, transform and axes."""
     for metric in METRICS:
@@ -123,7 +127,7 @@ def log_run_styles(recording: rr.RecordingStream, key: RunKey, *, plane_frame: b
 
 
 def send_run_rows(
-    recording: rr.RecordingStream,
+    recording: Stream,
     key: RunKey,
     *,
     epochs: np.ndarray,
@@ -138,7 +142,7 @@ def send_run_rows(
         )
 
 
-def set_run_time(recording: rr.RecordingStream, *, epoch: int, env_steps: int) -> None:
+def set_run_time(recording: Stream, *, epoch: int, env_steps: int) -> None:
     recording.set_time("epoch", sequence=epoch)
     recording.set_time("env_steps", sequence=env_steps)
 
@@ -153,13 +157,13 @@ def plane_label(key: RunKey, plane: LatestPlane, note: str = "") -> str:
 
 
 def log_run_plane(
-    recording: rr.RecordingStream, key: RunKey, plane: LatestPlane, *, note: str = "", clip_lines: bool = True
+    recording: Stream, key: RunKey, plane: LatestPlane, *, note: str = "", clip_lines: bool = True
 ) -> None:
     """A run's plane at its epoch and env steps: the points by class, the label, and (``clip_lines``) its clip lines."""
     root = plane_root(key)
     set_run_time(recording, epoch=plane.epoch, env_steps=plane.env_steps)
     if clip_lines:
-        log_clip(recording, PlaneLines.of_settings(algorithm(plane.algo).clip_rule, plane.settings), root=root)  # type: ignore[arg-type]
+        log_clip(recording, PlaneLines.of_settings(algorithm(plane.algo).clip_rule, plane.settings), root=root)
     recording.log(
         f"{root}/points",
         rr.Points2D(
@@ -171,7 +175,7 @@ def log_run_plane(
     log_plane_label(recording, key, plane_label(key, plane, note))
 
 
-def log_plane_label(recording: rr.RecordingStream, key: RunKey, text: str) -> None:
+def log_plane_label(recording: Stream, key: RunKey, text: str) -> None:
     recording.log(
         f"{plane_root(key)}/label",
         rr.Points2D(PLANE_LABEL_AT, labels=[text], show_labels=True, radii=[-0.1], colors=[AXIS_LINE]),

@@ -8,7 +8,8 @@ rerun's gRPC client, once severed, never re-connects by itself. So the recorder
 (:mod:`ppg_viz.rerun.recorder`) checks the stream at every epoch's flush and, when it broke, asks
 :meth:`LiveView.recover` where to stream now: to the same server if it still runs, else to a
 new one started on the same ports with the run's files so far, so the page shows the whole
-run again; a server that runs but takes no data is restarted the same way. Each recovery
+run again; a server that runs but takes no data is restarted the same way, unless it answers
+(then a page loading the run so far holds it back, and it is given time). Each recovery
 prints one line and records one event; the file never depends on any of it. This module
 imports nothing of rerun's, so that :func:`quiet_rerun_logs` can run before rerun loads.
 docs/recording.md has the contract.
@@ -19,6 +20,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +38,16 @@ LIVE_FLUSH_SECS = 10.0
 LIVE_HANG_SECS = 20.0
 """A recorder call this long is held by the live stream: rerun's send waits for room in a
 queue that a hung server does not drain, and no timeout applies there. The server is then
-stopped, which frees the call with an error, and restarted."""
+stopped, which frees the call with an error, and restarted, unless it answers
+(:meth:`LiveView.held_back`): then it is asked again every LIVE_HANG_SECS."""
+
+LIVE_BEHIND_LIMIT_SECS = 120.0
+"""How long a server that takes no data but answers is waited for before it is restarted.
+rerun's server sends every new viewer the run so far, then what arrives, and takes no more
+data while its slowest viewer is a full queue behind: a page opened late on a long run, drawn
+in software, loads for tens of seconds. Restarted then, every open page would reload the
+whole run and hold the new server back the same way (seen: restart after restart, and a page
+that never finished loading)."""
 
 MAX_RECOVERIES_IN_A_ROW = 3
 """Recoveries with no successful send between them before the live view is given up (a
@@ -86,6 +97,8 @@ class LiveView:
         """The line to say once a stream re-opened to the same server delivers."""
         self._hung_pid: int | None = None
         """The server :meth:`unblock` stopped."""
+        self._behind_since: float | None = None
+        """When the server started to take no data while answering (:meth:`held_back`)."""
         self._lock = threading.Lock()
 
     @property
@@ -112,8 +125,9 @@ class LiveView:
                 from ppg_core.vector_env import exit_description  # here: the vector env loads gymnasium
 
                 return self._restart(f"the rerun server (pid {pid}) {exit_description(ended)}")
-            if "timed out" in reason:  # it runs but took no data: hung, or too slow to be live
-                return self._restart(f"the rerun server (pid {pid}) took no data for {LIVE_FLUSH_SECS:.0f} s")
+            if "timed out" in reason:  # it runs but took no data: hung, or held back too long
+                taken = LIVE_FLUSH_SECS if self._behind_since is None else time.monotonic() - self._behind_since
+                return self._restart(f"the rerun server (pid {pid}) took no data for {taken:.0f} s")
             # It runs and dropped the stream: the trainer stalled (a quiet stream is dropped
             # after 22-30 s), or the connection broke. Said once the new stream delivers.
             self._coming_back = (
@@ -121,6 +135,19 @@ class LiveView:
                 f"({reason}); the view misses what was sent just before, {self.rrd_path.name} keeps it"
             )
             return self.viewer.grpc_url
+
+    def held_back(self) -> bool:
+        """The live stream took no data in time (a flush timed out, or a call was held by
+        rerun's full send queue): whether to keep it and wait. True while the server answers
+        (:meth:`RerunWebViewer.answers`: a viewer catching up holds it back, and what is queued
+        goes once it has) for at most :data:`LIVE_BEHIND_LIMIT_SECS` in a row; False for a
+        server that answers nothing (hung, stopped) or has been behind longer."""
+        if not self.viewer.answers():
+            return False
+        now = time.monotonic()
+        if self._behind_since is None:
+            self._behind_since = now
+        return now - self._behind_since < LIVE_BEHIND_LIMIT_SECS
 
     def server_ended(self) -> bool:
         """Whether the server's process has ended: its stream cannot hold, even where rerun's
@@ -139,7 +166,7 @@ class LiveView:
         if not self._lock.acquire(blocking=False):
             return
         try:
-            if not self.lost:
+            if not self.lost and not self.held_back():
                 self._hung_pid = self.viewer.process.pid
                 self.viewer.stop()
         finally:
@@ -149,12 +176,14 @@ class LiveView:
         """The live stream delivered an epoch: say a re-connection, and start a new count of breaks."""
         with self._lock:
             self._in_a_row = 0
+            self._behind_since = None
             if self._coming_back is not None:
                 self.recoveries += 1
                 self._report("live_view_back", self._coming_back)
                 self._coming_back = None
 
     def _restart(self, why: str) -> str | None:
+        self._behind_since = None
         old = self.viewer
         old.stop()  # reap it and free its ports (a console script may outlive the native server)
         try:
@@ -271,8 +300,8 @@ class HeldStream:
             for method, args, kwargs, times in calls:
                 if method == "log":
                     self.stream.reset_time()
-                    for timeline, time in times.items():
-                        self.stream.set_time(timeline, **time)
+                    for timeline, moment in times.items():
+                        self.stream.set_time(timeline, **moment)
                     self.stream.log(*args, **kwargs)
                 else:
                     self.stream.send_columns(*args, **kwargs)
@@ -292,7 +321,15 @@ class Recovers(Protocol):
 
     def server_ended(self) -> bool: ...
 
+    def held_back(self) -> bool: ...
+
     def recover(self, reason: str) -> str | None: ...
+
+
+@dataclass(frozen=True)
+class StreamBehind:
+    """A live stream's flush timed out, and its server answers: a viewer catching up holds it
+    back (:meth:`LiveView.held_back`). The stream stays; what it holds goes once the server takes it."""
 
 
 @dataclass(frozen=True)
@@ -302,8 +339,9 @@ class StreamBroke:
     url: str | None
 
 
-def flush_live_stream(stream: LiveStream, live: Recovers | None) -> StreamBroke | None:
-    """Flush ``stream`` for at most :data:`LIVE_FLUSH_SECS`; None when it held.
+def flush_live_stream(stream: LiveStream, live: Recovers | None) -> StreamBroke | StreamBehind | None:
+    """Flush ``stream`` for at most :data:`LIVE_FLUSH_SECS`; None when it held, :class:`StreamBehind`
+    when it timed out but its server answers (kept, and flushed again at the next call).
 
     One that broke (the rerun server died, or dropped the connection of a process that stalled),
     or whose server's process has ended, is dropped and ``live`` is asked where to stream now (:meth:`LiveView.recover`). The training
@@ -312,13 +350,24 @@ def flush_live_stream(stream: LiveStream, live: Recovers | None) -> StreamBroke 
         stream.flush(timeout_sec=LIVE_FLUSH_SECS)
     except RuntimeError as error:  # rerun's flush raises RuntimeError for a sink's failure
         reason = str(error)
+        if "timed out" in reason and live is not None and live.held_back():
+            return StreamBehind()
     else:
         # rerun's client may not have noticed a dead server yet (seen: two flushes after a
         # SIGKILL returned quietly); the next epoch's data would go nowhere.
         if live is None or not live.server_ended():
             return None
         reason = "the server's process ended"
-    # Dropping a stream waits for its gRPC thread: never on the caller's thread, in case that
-    # gRPC thread waits on a server that takes no data.
-    threading.Thread(target=stream.disconnect, name="live-stream-close", daemon=True).start()
+    drop_live_stream(stream)
     return StreamBroke(live.recover(reason) if live is not None else None)
+
+
+def drop_live_stream(stream: LiveStream, *, wait_secs: float = 0.0) -> bool:
+    """Drop a live stream on a thread of its own, waiting at most ``wait_secs`` for it; True
+    when it ended within them. Why: rerun's ``disconnect`` sends what is queued and waits for
+    the server to answer for it, for as long as the server takes no data (hung, or held back by
+    a page catching up; seen: minutes, after a flush that had returned)."""
+    closing = threading.Thread(target=stream.disconnect, name="live-stream-close", daemon=True)
+    closing.start()
+    closing.join(wait_secs)
+    return not closing.is_alive()

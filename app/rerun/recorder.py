@@ -38,7 +38,14 @@ from ..palette import AXIS_LINE, CLIP_LINE, KL_COLOURS, OBJECTIVE_COLOURS
 from ..plane_geometry import X_EXTENT, Y_EXTENT, PlaneLines
 from .blueprint import blueprint
 from .compact import CompactionError, compact_recording
-from .live import LIVE_HANG_SECS, HeldStream, flush_live_stream
+from .live import (
+    LIVE_HANG_SECS,
+    HeldStream,
+    Recovers,
+    StreamBehind,
+    drop_live_stream,
+    flush_live_stream,
+)
 from .plane import log_clip, log_plane_frame
 
 P = ParamSpec("P")
@@ -102,13 +109,11 @@ def snapshot_label(record: IterationRecord, *, shown: int, points: str | None = 
     return text
 
 
-class LiveLink(Protocol):
+class LiveLink(Recovers, Protocol):
     """Where the live stream goes, and what to do when it breaks (:class:`ppg_viz.rerun.live.LiveView`)."""
 
     @property
     def grpc_url(self) -> str: ...
-    def recover(self, reason: str) -> str | None: ...
-    def server_ended(self) -> bool: ...
     def confirm(self) -> None: ...
     def unblock(self) -> None: ...
 
@@ -203,8 +208,6 @@ class RerunRecorder(BaseObserver):
         self.live_recording: HeldStream | None = None
         """The live view's stream, while there is one: held, sent at each epoch's end and when the run pauses."""
         self._info: RunInfo | None = None
-        self._live_sent = False
-        """Whether the live stream delivered an epoch since it was (re-)opened."""
         self.file_path = rrd_path
         """The file this run writes: ``rrd_path``, or ``run.partN.rrd`` when resuming."""
         self._pending: list[IterationRecord] = []
@@ -249,18 +252,20 @@ class RerunRecorder(BaseObserver):
             threading.Thread(target=self._watch_live, name="live-stream-watchdog", daemon=True).start()
 
     def _watch_live(self) -> None:
-        """Free a call held by the live stream (:data:`ppg_viz.rerun.live.LIVE_HANG_SECS`), once per call.
-        The seconds are this thread's own ticks, not the clock's: a trainer stopped for a while
-        (SIGSTOP, a suspended laptop) counts none, and its call in progress is not stuck."""
-        watched_call, ticks, freed = None, 0, None
+        """Free a call held by the live stream (:data:`ppg_viz.rerun.live.LIVE_HANG_SECS`): asked again
+        every LIVE_HANG_SECS the same call is held, since a server that a page catching up holds
+        back is waited for (:meth:`ppg_viz.rerun.live.LiveView.held_back`). The seconds are this
+        thread's own ticks, not the clock's: a trainer stopped for a while (SIGSTOP, a suspended
+        laptop) counts none, and its call in progress is not stuck."""
+        watched_call, ticks = None, 0
         while not self._ended.wait(1.0):
             since, live = self._busy_since, self.live
             if since is None or since != watched_call:
                 watched_call, ticks = since, 0
                 continue
             ticks += 1
-            if ticks >= LIVE_HANG_SECS and since != freed and live is not None and self.live_recording is not None:
-                freed = since
+            if ticks >= LIVE_HANG_SECS and live is not None and self.live_recording is not None:
+                ticks = 0
                 live.unblock()
 
     def _open(self, sink: rr.FileSink | rr.GrpcSink) -> rr.RecordingStream:
@@ -519,10 +524,13 @@ class RerunRecorder(BaseObserver):
     def _flush_live(self) -> None:
         """Flush the live stream. One that broke (:func:`ppg_viz.rerun.live.flush_live_stream`:
         the rerun server died, or dropped the connection of a trainer that stalled) is replaced
-        by a new stream to where the live link says, or live streaming stops (the file goes on)."""
+        by a new stream to where the live link says, or live streaming stops (the file goes on).
+        One whose server is held back by a viewer catching up stays, and is flushed again next time."""
         if self.live_recording is None:
             return
         broke = flush_live_stream(self.live_recording, self.live)
+        if isinstance(broke, StreamBehind):
+            return
         if broke is not None:
             self.live_recording = None
             if broke.url is None:
@@ -535,10 +543,8 @@ class RerunRecorder(BaseObserver):
             # (seen in Chromium after a 45 s stall, and on a page opened after it).
             self.live_recording = self._open_live(rr.GrpcSink(url), fixed_parts=False)
             self._episode_columns_epoch.pop(id(self.live_recording), None)
-            self._live_sent = False
             return
-        if not self._live_sent and self.live is not None:
-            self._live_sent = True
+        if self.live is not None:
             self.live.confirm()
 
     @watched
@@ -588,7 +594,9 @@ class RerunRecorder(BaseObserver):
         if self.recording is not None:
             self._flush_live()
             if self.live_recording is not None:
-                self.live_recording.disconnect()
+                # Not waited for: a server held back by a page has taken the last epoch without
+                # answering for it, and rerun's disconnect waits for that answer (seen: minutes).
+                drop_live_stream(self.live_recording)
                 self.live_recording = None
             self._ended.set()  # nothing live is sent from here on: the compaction may take long
             self.recording.flush()

@@ -47,6 +47,7 @@ bench: setup chromium $(RUN)/run.rrd
 	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 4
 	$(BIN)/python bench/startup.py --env AntBulletEnv-v0 --runs 3
 	$(BIN)/python bench/grid_overhead.py --env HopperBulletEnv-v0 --epochs 5 --repeats 3
+	$(BIN)/python bench/grid_page.py --env HopperBulletEnv-v0 --every-secs 2 10 30 --repeats 1
 	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 10 --rounds 2
 	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 6 --rounds 2 --robot-every 2
 	$(BIN)/python bench/viewer_overhead.py --env AntBulletEnv-v0 --epochs 10 --rounds 2 --page --skip-epochs 4

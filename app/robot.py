@@ -176,6 +176,8 @@ class RobotRenderer(BaseObserver):
         self._clip: tuple[int, int] | None = None
         """(epoch, frames received) of the clip asked for last."""
         self._busy = threading.Event()
+        self._ending = threading.Event()
+        """Set by :meth:`on_run_end` before it may kill the render process: that end is not a loss."""
         self._process: mp.process.BaseProcess | None = None
         self._requests: mp.Queue | None = None
         self._frames: mp.Queue | None = None
@@ -223,7 +225,8 @@ class RobotRenderer(BaseObserver):
                 if self._process is None:
                     return
                 if not self._process.is_alive():
-                    self._report_lost(self._process)
+                    if not self._ending.is_set():  # else the run's end stopped it, and says so itself
+                        self._report_lost(self._process)
                     return
                 continue
             except (EOFError, OSError):
@@ -281,6 +284,7 @@ class RobotRenderer(BaseObserver):
         return not self._busy.is_set()
 
     def on_run_end(self) -> None:
+        self._ending.set()
         if self._requests is not None:
             with contextlib.suppress(Exception):
                 self._requests.put(None, timeout=1)

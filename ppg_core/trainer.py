@@ -114,15 +114,13 @@ class Trainer:
         self._starting_envs: VectorEnv | None = None
         if not resume:
             self.files = RunFiles.create(run_dir, config, self.versions)
-            # The env workers make their envs while this process builds its networks: the
-            # first Adam alone takes 2 s (it imports torch._dynamo), as long as the workers.
+            # The env workers make their envs while this process builds its networks.
             self._starting_envs = self._new_envs(wait=False)
         try:
             torch.manual_seed(config.seed)
             self.policy = build_policy(config.policy_spec, self.obs_dim, self.act_dim)
             self.value = ValueFunction(self.obs_dim, config.hidden_sizes, config.activation)
-            self.policy_optimizer = adam(self.policy.parameters(), lr=config.pi_lr)
-            self.value_optimizer = adam(self.value.parameters(), lr=config.vf_lr)
+            self._optimizers = self._build_optimizers()
             if resume:
                 self.files = RunFiles(run_dir)
                 self._restore()
@@ -137,6 +135,35 @@ class Trainer:
         self._notes: queue.SimpleQueue[tuple[EventKind, str]] = queue.SimpleQueue()
         self._failed_observers: set[tuple[int, str]] = set()
         """(observer, method) pairs that raised and were said once (:meth:`_tell`)."""
+
+    def _build_optimizers(self) -> concurrent.futures.Future[tuple[torch.optim.Adam, torch.optim.Adam]]:
+        """The policy's and the value function's Adam, built on a thread of their own.
+
+        Why: a process's first stock optimizer imports ``torch._dynamo`` (each ``step`` needs it),
+        over a second of the run's start-up (docs/benchmarks.md), and in Algorithm 1 nothing
+        uses an optimizer before the first roll-out has ended: the roll-out acts with the policy
+        alone. So the import overlaps the env workers' start and the first roll-out. Building an
+        optimizer draws no random numbers and runs no kernel, so the run is the same either way;
+        :attr:`policy_optimizer` and :attr:`value_optimizer` wait for it.
+        """
+        config, policy, value = self.config, self.policy, self.value
+
+        def build() -> tuple[torch.optim.Adam, torch.optim.Adam]:
+            return adam(policy.parameters(), lr=config.pi_lr), adam(value.parameters(), lr=config.vf_lr)
+
+        builder = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="optimizers")
+        try:
+            return builder.submit(build)
+        finally:
+            builder.shutdown(wait=False)
+
+    @property
+    def policy_optimizer(self) -> torch.optim.Adam:
+        return self._optimizers.result()[0]
+
+    @property
+    def value_optimizer(self) -> torch.optim.Adam:
+        return self._optimizers.result()[1]
 
     # ---- checkpoints -----------------------------------------------------------------------
 

@@ -8,6 +8,8 @@ ends) and times, from the moment it is launched:
 - start-up: until the first epoch begins: the line ``training ... on ...`` (printed just before
   the trainer starts) plus the trainer's own time to its first epoch's start, from timing.csv
   (``Time - EpochSecs`` of epoch 0: starting the env workers);
+- the first epoch's end: when the first plane and epoch line are there to see (start-up plus
+  the first epoch, which takes whatever start-up work overlaps it);
 - shut-down: from the end of the last epoch (``Time`` of the last row) until the process has
   exited: saving, the robot clip in flight, stopping the servers, the interpreter's exit.
 
@@ -43,6 +45,7 @@ class Options:
 @dataclass(frozen=True)
 class Timing:
     startup_secs: float
+    first_epoch_end_secs: float
     shutdown_secs: float
     total_secs: float
 
@@ -68,8 +71,9 @@ def time_one(options: Options, run_dir: Path) -> Timing:
     with open(run_dir / "timing.csv") as handle:
         rows = list(csv.DictReader(handle))
     first_epoch_start = training_line_at + float(rows[0]["Time"]) - float(rows[0]["EpochSecs"])
+    first_epoch_end = training_line_at + float(rows[0]["Time"])
     last_epoch_end = training_line_at + float(rows[-1]["Time"])
-    return Timing(first_epoch_start, exited_at - last_epoch_end, exited_at)
+    return Timing(first_epoch_start, first_epoch_end, exited_at - last_epoch_end, exited_at)
 
 
 def main(options: Options) -> None:
@@ -79,15 +83,17 @@ def main(options: Options) -> None:
             timing = time_one(options, Path(folder) / f"run{index}")
             timings.append(timing)
             print(
-                f"run {index}: start-up {timing.startup_secs:5.2f} s, shut-down {timing.shutdown_secs:5.2f} s, "
-                f"whole {timing.total_secs:5.1f} s",
+                f"run {index}: start-up {timing.startup_secs:5.2f} s, first epoch's end {timing.first_epoch_end_secs:5.2f} s, "
+                f"shut-down {timing.shutdown_secs:5.2f} s, whole {timing.total_secs:5.1f} s",
                 flush=True,
             )
     startup = statistics.median(timing.startup_secs for timing in timings)
+    first_end = statistics.median(timing.first_epoch_end_secs for timing in timings)
     shutdown = statistics.median(timing.shutdown_secs for timing in timings)
     print(
         f"ppg-viz train --env {options.env} --no-viewer {' '.join(options.extra)}: median of {options.runs}: "
-        f"start-up to the first epoch {startup:.2f} s, shut-down after the last {shutdown:.2f} s"
+        f"start-up to the first epoch {startup:.2f} s, the first epoch's end {first_end:.2f} s, "
+        f"shut-down after the last {shutdown:.2f} s"
     )
 
 

@@ -8,7 +8,9 @@ paper's settings with one env, (3) with the default number of envs and workers, 
 ratios of (2) and (3) to (1): over whole epochs, and over the roll-out phase alone (Algorithm
 1, line 4), with the seconds per epoch of the update phase (advantages, policy iterations,
 value fit) beside them, from the run's timing.csv. Raw stepping is measured between the
-training runs too and averaged, since these machines are noisy.
+training runs too and averaged, since these machines are noisy. Last, raw stepping in as
+many processes at once as the default has workers: the most those workers could reach on
+this machine, which on two vCPUs that share a physical core, or a busy host, is less than 2x.
 
 With ``--compare-actors`` it times instead the two ways the roll-out can act, in alternating
 runs of the default set-up: the numpy copy of the policy's layers (what an MLP policy uses)
@@ -19,10 +21,12 @@ and prints their ratio.
 from __future__ import annotations
 
 import csv
+import multiprocessing as mp
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import tyro
 
@@ -63,6 +67,40 @@ def raw_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
     elapsed = time.perf_counter() - started
     env.close()
     return steps / elapsed
+
+
+def _step_for(env_id: str, seconds: float, seed: int, start: Any, rates: Any) -> None:
+    """Random-action steps of one env for ``seconds`` from when every process is ready; puts its steps/s."""
+    env = make_env(env_id, 1000)
+    with quiet_native_output():
+        env.reset(seed=seed)
+    env.action_space.seed(seed)
+    start.wait()
+    steps, started = 0, time.perf_counter()
+    while time.perf_counter() - started < seconds:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        steps += 1
+        if terminated or truncated:
+            env.reset()
+    rates.put(steps / (time.perf_counter() - started))
+    env.close()
+
+
+def raw_in_parallel(env_id: str, processes: int, seconds: float = 3.0) -> list[float]:
+    """Raw stepping in ``processes`` processes at once, over the same seconds: their sum is what
+    that many env workers can reach at most on this machine (less than ``processes`` times one
+    alone where cores share a physical core or the host is busy)."""
+    context = mp.get_context("spawn")
+    start, rates = context.Barrier(processes), context.Queue()
+    workers = [
+        context.Process(target=_step_for, args=(env_id, seconds, seed, start, rates)) for seed in range(processes)
+    ]
+    for worker in workers:
+        worker.start()
+    found = [rates.get(timeout=120) for _ in workers]
+    for worker in workers:
+        worker.join()
+    return found
 
 
 @dataclass(frozen=True)
@@ -126,16 +164,22 @@ def main(args: Options) -> None:
     if args.compare_actors:
         compare_actors(args)
         return
-    raws = [raw_steps_per_second(args.env, args.raw_steps)]
     threads = args.torch_threads
+    default = TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, torch_threads=threads)
+    raws, parallels = [], []
+
+    def measure_raw() -> None:
+        raws.append(raw_steps_per_second(args.env, args.raw_steps))
+        parallels.append(sum(raw_in_parallel(args.env, default.workers)))
+
+    measure_raw()
     single = train_and_time(
         TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, num_envs=1, torch_threads=threads)
     )
-    raws.append(raw_steps_per_second(args.env, args.raw_steps))
-    default = TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, torch_threads=threads)
+    measure_raw()
     vectorised = train_and_time(default)
-    raws.append(raw_steps_per_second(args.env, args.raw_steps))
-    raw = sum(raws) / len(raws)
+    measure_raw()
+    raw, parallel = sum(raws) / len(raws), sum(parallels) / len(parallels)
 
     print(
         f"env {args.env}, algo {args.algo}, {args.epochs} epochs of {default.steps_per_epoch} steps "
@@ -143,6 +187,10 @@ def main(args: Options) -> None:
     )
     print(
         f"raw random-action stepping, 1 env, 1 process : {raw:8.0f} steps/s  (runs: {', '.join(f'{r:.0f}' for r in raws)})"
+    )
+    print(
+        f"raw stepping, {default.workers} processes at once   : {parallel:8.0f} steps/s  ratio {parallel / raw:.2f}"
+        f"  (runs: {', '.join(f'{r:.0f}' for r in parallels)}; the most {default.workers} workers can reach here)"
     )
     for name, run in (
         ("training, 1 env in-process", single),

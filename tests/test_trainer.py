@@ -222,7 +222,11 @@ def child_processes() -> set[int]:
     resource tracker left out (it stays for the whole session once a process was spawned)."""
     found = set()
     for task in Path(f"/proc/{os.getpid()}/task").iterdir():
-        for child in (task / "children").read_text().split():
+        try:
+            children = (task / "children").read_text().split()
+        except FileNotFoundError:  # a thread that ended between the listing and the read (seen in
+            continue  # CI; a Trainer's optimizer builder is one such short-lived thread)
+        for child in children:
             with contextlib.suppress(OSError):
                 if b"resource_tracker" not in Path(f"/proc/{child}/cmdline").read_bytes():
                     found.add(int(child))

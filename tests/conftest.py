@@ -124,3 +124,16 @@ def save_what_the_server_holds(grpc_url: str, save_to: Path) -> subprocess.Popen
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
+
+
+def child_pids(pid: int) -> list[int]:
+    """The processes ``pid`` started, from every one of its threads (Linux:
+    /proc/<pid>/task/*/children; a thread's fork is listed under it). A thread that ends
+    between the listing and the read is skipped (seen in CI: a trainer's threads come and go)."""
+    found: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            found += [int(child) for child in (task / "children").read_text().split()]
+        except FileNotFoundError:
+            continue
+    return found

@@ -29,6 +29,8 @@ import torch
 from ppg_core.config import TrainConfig
 from ppg_core.trainer import Trainer
 
+from .conftest import child_pids
+
 HARNESS = Path(__file__).with_name("kill_points.py")
 EPOCHS = 6
 
@@ -63,11 +65,7 @@ def resumed_then_killed(env: str, run_dir: Path, *, worker: bool) -> subprocess.
 
 def env_workers(pid: int) -> list[int]:
     """The env worker processes ``pid`` started (Linux: /proc/<pid>/task/*/children)."""
-    found = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        for child in (task / "children").read_text().split():
-            if b"multiprocessing" in Path(f"/proc/{child}/cmdline").read_bytes():
-                found.append(int(child))
+    found = [child for child in child_pids(pid) if b"multiprocessing" in Path(f"/proc/{child}/cmdline").read_bytes()]
     assert found, "no env worker processes"
     return found
 

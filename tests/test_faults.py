@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import port_flags, save_what_the_server_holds
+from .conftest import child_pids, port_flags, save_what_the_server_holds
 
 FAST = [
     "--env",
@@ -58,14 +58,6 @@ def start_train(*args: str) -> subprocess.Popen[str]:
     )
 
 
-def children(pid: int) -> list[int]:
-    """The processes ``pid`` started (Linux: /proc/<pid>/task/*/children)."""
-    found: list[int] = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        found += [int(child) for child in (task / "children").read_text().split()]
-    return found
-
-
 def command_line(pid: int) -> str:
     return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
 
@@ -90,8 +82,8 @@ def test_killing_an_env_worker_stops_the_run_with_one_line_and_resume_continues(
     process = start_train("--epochs", "500", "--no-viewer", "--out", str(run_dir))
     try:
         wait_for_epochs(process, run_dir, 2)
-        workers = [pid for pid in children(process.pid) if "multiprocessing.spawn" in command_line(pid)]
-        assert len(workers) == 2, [command_line(pid) for pid in children(process.pid)]
+        workers = [pid for pid in child_pids(process.pid) if "multiprocessing.spawn" in command_line(pid)]
+        assert len(workers) == 2, [command_line(pid) for pid in child_pids(process.pid)]
         os.kill(workers[1], signal.SIGKILL)
         _, stderr = process.communicate(timeout=60)
     finally:
@@ -211,11 +203,11 @@ def test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_
     process = start_logged(tmp_path, "--epochs", str(epochs), "--out", str(run_dir), "--serve-secs", "120", *flags)
     try:
         wait_for_epochs(process, run_dir, 2)
-        (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
+        (server,) = [pid for pid in child_pids(process.pid) if "--serve-web" in command_line(pid)]
         ports = ports_of(server)
         os.killpg(server, signal.SIGKILL)  # the console script and the native server under it
         wait_until(lambda: "training done" in (tmp_path / "stdout.txt").read_text(), "end of training", process, 120)
-        servers = lambda: [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]  # noqa: E731
+        servers = lambda: [pid for pid in child_pids(process.pid) if "--serve-web" in command_line(pid)]  # noqa: E731
         wait_until(lambda: len(servers()) == 1 and server not in servers(), "a restarted server alone", process, 60)
         (restarted,) = servers()
         assert ports_of(restarted)[0] == ports[0]
@@ -267,7 +259,7 @@ def test_a_trainer_stalled_45_s_re_connects_its_live_stream_by_itself_and_says_s
         time.sleep(45)  # rerun's server dropped a stream quiet for 30 s in 3 tries of 4, for 22 s in none
         os.kill(process.pid, signal.SIGCONT)
         wait_until(lambda: "training done" in (tmp_path / "stdout.txt").read_text(), "end of training", process, 120)
-        (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
+        (server,) = [pid for pid in child_pids(process.pid) if "--serve-web" in command_line(pid)]
         grpc_port, _ = ports_of(server)
         seen = epochs_on_server(f"rerun+http://127.0.0.1:{grpc_port}/proxy", tmp_path / "client.rrd", epochs - 1)
     finally:
@@ -299,7 +291,7 @@ def test_killing_the_robot_render_process_says_so_once_and_training_and_run_rrd_
     )
     try:
         wait_for_epochs(process, run_dir, 2)
-        niced = lambda: [pid for pid in children(process.pid) if niceness(pid) == 19]  # noqa: E731
+        niced = lambda: [pid for pid in child_pids(process.pid) if niceness(pid) == 19]  # noqa: E731
         wait_until(lambda: bool(niced()), "render process at the lowest priority", process, 60)
         (renderer,) = niced()
         os.kill(renderer, signal.SIGKILL)
@@ -468,7 +460,7 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
             page.wait_for_selector("canvas", timeout=180_000)
             before = class_colours(page, tmp_path / "before.png")
             page.evaluate("window.__opened_before_the_restart = true")  # a reload clears it
-            (server,) = [pid for pid in children(process.pid) if "--serve-web" in command_line(pid)]
+            (server,) = [pid for pid in child_pids(process.pid) if "--serve-web" in command_line(pid)]
             os.killpg(server, signal.SIGKILL)
             wait_until(lambda: "live view lost" in stderr.read_text(), "the restart", process, 60)
             # Polled every second, not at each frame: a page behind a live stream draws few of them.

@@ -24,7 +24,7 @@ from ppg_core.records import QueuedObserver
 from ppg_core.trainer import Trainer
 from ppg_core.vector_env import EnvWorkerDied, VectorEnv, VectorStep
 
-from .conftest import Recorder
+from .conftest import Recorder, child_pids
 
 ENV = "InvertedPendulumBulletEnv-v0"
 
@@ -221,15 +221,10 @@ def child_processes() -> set[int]:
     """This process's children now (Linux: /proc/<pid>/task/*/children), multiprocessing's
     resource tracker left out (it stays for the whole session once a process was spawned)."""
     found = set()
-    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
-        try:
-            children = (task / "children").read_text().split()
-        except FileNotFoundError:  # a thread that ended between the listing and the read (seen in
-            continue  # CI; a Trainer's optimizer builder is one such short-lived thread)
-        for child in children:
-            with contextlib.suppress(OSError):
-                if b"resource_tracker" not in Path(f"/proc/{child}/cmdline").read_bytes():
-                    found.add(int(child))
+    for child in child_pids(os.getpid()):
+        with contextlib.suppress(OSError):
+            if b"resource_tracker" not in Path(f"/proc/{child}/cmdline").read_bytes():
+                found.add(child)
     return found
 
 

@@ -8,9 +8,10 @@ paper's settings with one env, (3) with the default number of envs and workers, 
 ratios of (2) and (3) to (1): over whole epochs, and over the roll-out phase alone (Algorithm
 1, line 4), with the seconds per epoch of the update phase (advantages, policy iterations,
 value fit) beside them, from the run's timing.csv. Raw stepping is measured between the
-training runs too and averaged, since these machines are noisy. Last, raw stepping in as
-many processes at once as the default has workers: the most those workers could reach on
-this machine, which on two vCPUs that share a physical core, or a busy host, is less than 2x.
+training runs too and averaged, since these machines are noisy; beside each of those, raw
+stepping in as many processes at once as the default has workers (3 s): the most those
+workers could reach on this machine, less than 2x where two vCPUs share a physical core or
+the host is busy.
 
 With ``--compare-actors`` it times instead the two ways the roll-out can act, in alternating
 runs of the default set-up: the numpy copy of the policy's layers (what an MLP policy uses)

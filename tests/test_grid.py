@@ -43,6 +43,16 @@ def epochs_of(run_dir: Path) -> int:
     return len((run_dir / "progress.csv").read_text().strip().splitlines()) - 1
 
 
+def kept_epochs(run_dir: Path) -> int:
+    """The epochs checkpoints/last.pt keeps (0 without one): where a resume starts. A run cut
+    between an epoch's progress.csv row and its checkpoint redoes that epoch (RunFiles.truncate_to)."""
+    from ppg_core.run_files import RunFiles
+
+    if not (run_dir / "checkpoints" / "last.pt").is_file():
+        return 0
+    return int(RunFiles(run_dir).load_checkpoint()["epochs_done"])
+
+
 def assert_complete(out: Path, epochs: int) -> None:
     runs = manifest(out)["runs"]
     assert sorted(runs) == [f"{ENV}/{a}/s{s}" for a in ("ppg", "vpg") for s in (1, 2)]
@@ -98,8 +108,12 @@ def wait_for(condition, what: str, timeout: float, process: subprocess.Popen | N
 def test_interrupted_grid_resumes_only_the_missing_runs(tmp_path: Path, signal_number: int) -> None:
     """SIGINT (exit 130) or SIGKILL mid-way: no run's process outlives the grid, every run keeps its
     last epoch, and the same command finishes only what is missing, each cut run from its checkpoint."""
-    out = tmp_path / "grid"
-    process = subprocess.Popen(grid_args(out, epochs=12), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, epochs_total = tmp_path / "grid", 40
+    # Enough epochs that the runs are still going when their processes end: after a SIGKILL of
+    # the driver, Ray takes seconds to end its tasks, time enough for 10 tiny epochs (seen).
+    process = subprocess.Popen(
+        grid_args(out, epochs=epochs_total), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     progress_files = lambda: [p for p in out.glob("runs/*/*/s*/progress.csv") if p.is_file()]  # noqa: E731
     wait_for(lambda: any(epochs_of(p.parent) >= 2 for p in progress_files()), "run with 2 epochs", 240, process)
     pids = [pid for p in progress_files() if (pid := task_pid(p.parent)) is not None]
@@ -112,16 +126,19 @@ def test_interrupted_grid_resumes_only_the_missing_runs(tmp_path: Path, signal_n
     if signal_number == signal.SIGINT:
         assert "running" not in states  # the driver marked its cancelled runs
     cut = {p.parent: epochs_of(p.parent) for p in progress_files()}
-    assert any(0 < epochs < 12 for epochs in cut.values())
+    assert any(0 < epochs < epochs_total for epochs in cut.values()), cut
+    kept = {run_dir: kept_epochs(run_dir) for run_dir in cut}
+    assert all(cut[run_dir] - 1 <= epochs <= cut[run_dir] for run_dir, epochs in kept.items())
     done_before = {n for n, e in manifest(out)["runs"].items() if e["state"] == "done"}
-    resumed = subprocess.run(grid_args(out, epochs=12), capture_output=True, text=True, timeout=600)
+    resumed = subprocess.run(grid_args(out, epochs=epochs_total), capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr
     assert f"{len(done_before)} run(s) done, {4 - len(done_before)} to run" in resumed.stdout
-    assert_complete(out, 12)
-    for run_dir, epochs in cut.items():
+    assert_complete(out, epochs_total)
+    for run_dir, epochs in kept.items():
         if epochs > 0 and run_dir.relative_to(out / "runs").as_posix() not in done_before:
             resumed_at = re.findall(r"resumed at epoch (\d+)", (run_dir / "events.jsonl").read_text())
-            assert resumed_at and int(resumed_at[0]) >= epochs  # from its checkpoint, nothing redone
+            # From its checkpoint: at most the epoch in flight is redone.
+            assert resumed_at and int(resumed_at[0]) == epochs
 
 
 def test_a_run_that_fails_twice_is_reported_and_left_out_of_the_report(tmp_path: Path) -> None:

@@ -55,16 +55,25 @@ class Options:
     """Pairs of runs for --compare-actors."""
 
 
-def raw_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
+def _random_env(env_id: str, seed: int) -> Any:
     env = make_env(env_id, 1000)
     with quiet_native_output():
         env.reset(seed=seed)
     env.action_space.seed(seed)
+    return env
+
+
+def _random_step(env: Any) -> None:
+    _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+    if terminated or truncated:
+        env.reset()
+
+
+def raw_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
+    env = _random_env(env_id, seed)
     started = time.perf_counter()
     for _ in range(steps):
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated or truncated:
-            env.reset()
+        _random_step(env)
     elapsed = time.perf_counter() - started
     env.close()
     return steps / elapsed
@@ -72,17 +81,12 @@ def raw_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
 
 def _step_for(env_id: str, seconds: float, seed: int, start: Any, rates: Any) -> None:
     """Random-action steps of one env for ``seconds`` from when every process is ready; puts its steps/s."""
-    env = make_env(env_id, 1000)
-    with quiet_native_output():
-        env.reset(seed=seed)
-    env.action_space.seed(seed)
+    env = _random_env(env_id, seed)
     start.wait()
     steps, started = 0, time.perf_counter()
     while time.perf_counter() - started < seconds:
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        _random_step(env)
         steps += 1
-        if terminated or truncated:
-            env.reset()
     rates.put(steps / (time.perf_counter() - started))
     env.close()
 

@@ -13,6 +13,13 @@ stepping in as many processes at once as the default has workers (3 s): the most
 workers could reach on this machine, less than 2x where two vCPUs share a physical core or
 the host is busy.
 
+It also counts the CPU seconds each env step costs over whole epochs (this process with all
+its threads, and its env workers, from psutil at every epoch's end), beside raw stepping's
+alone and in those parallel processes: ``C`` cores / CPU seconds per step is the most steps/s
+the run could make were every core busy all the time, however well its work overlapped. The
+gap between that bound and the rate is waiting; a target above the bound needs less work
+per step, not more overlap.
+
 With ``--compare-actors`` it times instead the two ways the roll-out can act, in alternating
 runs of the default set-up: the numpy copy of the policy's layers (what an MLP policy uses)
 and the torch module itself under ``torch.inference_mode()`` (what any other policy uses),
@@ -29,12 +36,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import psutil
 import tyro
 
 from ppg_core import networks
 from ppg_core.algorithms import AlgorithmName
-from ppg_core.config import TrainConfig
+from ppg_core.config import TrainConfig, usable_cores
 from ppg_core.envs import make_env, quiet_native_output
+from ppg_core.records import BaseObserver, EpochRecord
 from ppg_core.trainer import Trainer
 
 
@@ -69,32 +78,41 @@ def _random_step(env: Any) -> None:
         env.reset()
 
 
-def raw_steps_per_second(env_id: str, steps: int, seed: int = 0) -> float:
+@dataclass(frozen=True)
+class Raw:
+    steps_per_second: float
+    cpu_secs_per_step: float
+    """This process's CPU seconds per step (one thread: the env's)."""
+
+
+def raw_stepping(env_id: str, steps: int, seed: int = 0) -> Raw:
     env = _random_env(env_id, seed)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     for _ in range(steps):
         _random_step(env)
-    elapsed = time.perf_counter() - started
+    elapsed, cpu = time.perf_counter() - started, time.process_time() - cpu_started
     env.close()
-    return steps / elapsed
+    return Raw(steps / elapsed, cpu / steps)
 
 
 def _step_for(env_id: str, seconds: float, seed: int, start: Any, rates: Any) -> None:
-    """Random-action steps of one env for ``seconds`` from when every process is ready; puts its steps/s."""
+    """Random-action steps of one env for ``seconds`` from when every process is ready; puts
+    its steps/s and CPU seconds per step."""
     env = _random_env(env_id, seed)
     start.wait()
-    steps, started = 0, time.perf_counter()
+    steps, started, cpu_started = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - started < seconds:
         _random_step(env)
         steps += 1
-    rates.put(steps / (time.perf_counter() - started))
+    rates.put(Raw(steps / (time.perf_counter() - started), (time.process_time() - cpu_started) / steps))
     env.close()
 
 
-def raw_in_parallel(env_id: str, processes: int, seconds: float = 3.0) -> list[float]:
-    """Raw stepping in ``processes`` processes at once, over the same seconds: their sum is what
-    that many env workers can reach at most on this machine (less than ``processes`` times one
-    alone where cores share a physical core or the host is busy)."""
+def raw_in_parallel(env_id: str, processes: int, seconds: float = 3.0) -> list[Raw]:
+    """Raw stepping in ``processes`` processes at once, over the same seconds: their summed rate
+    is what that many env workers can reach at most on this machine (less than ``processes``
+    times one alone where cores share a physical core or the host is busy, which shows as
+    more CPU per step too)."""
     context = mp.get_context("spawn")
     start, rates = context.Barrier(processes), context.Queue()
     workers = [
@@ -119,15 +137,43 @@ class Training:
     """Env steps per wall second of the roll-out phase alone."""
     update_secs_per_epoch: float
     """Advantages, policy iterations and value fit (side by side), per epoch."""
+    trainer_cpu_secs_per_step: float
+    """CPU seconds of the training process (every thread) per env step, over the measured epochs."""
+    worker_cpu_secs_per_step: float
+    """CPU seconds of the env worker processes per env step (0 in-process)."""
+
+
+class CpuMeter(BaseObserver):
+    """The CPU times of this process and of its children (the env workers) at every epoch's end."""
+
+    def __init__(self) -> None:
+        self.samples: list[tuple[float, float]] = []
+
+    def on_epoch(self, record: EpochRecord) -> None:
+        process = psutil.Process()
+        own = process.cpu_times()
+        children = 0.0
+        for child in process.children(recursive=True):
+            try:
+                times = child.cpu_times()
+            except psutil.NoSuchProcess:
+                continue
+            children += times.user + times.system
+        self.samples.append((own.user + own.system, children))
 
 
 def train_and_time(config: TrainConfig) -> Training:
+    meter = CpuMeter()
     with tempfile.TemporaryDirectory() as folder:
-        trainer = Trainer(config, run_dir=Path(folder) / "run")
+        trainer = Trainer(config, run_dir=Path(folder) / "run", observers=[meter])
         trainer.run()
         with open(Path(folder) / "run" / "timing.csv") as handle:
             rows = list(csv.DictReader(handle))
     measured = rows[1:] if len(rows) > 1 else rows
+    # The same epochs as the rates: from the first epoch's end to the last's (a single epoch: all of it).
+    (own_first, workers_first), (own_last, workers_last) = (
+        (meter.samples[0], meter.samples[-1]) if len(meter.samples) > 1 else ((0.0, 0.0), meter.samples[-1])
+    )
 
     def total(column: str) -> float:
         return sum(float(row[column]) for row in measured)
@@ -137,6 +183,8 @@ def train_and_time(config: TrainConfig) -> Training:
         epoch_steps_per_second=steps / total("EpochSecs"),
         rollout_steps_per_second=steps / total("RolloutSecs"),
         update_secs_per_epoch=total("UpdateSecs") / len(measured),
+        trainer_cpu_secs_per_step=(own_last - own_first) / steps,
+        worker_cpu_secs_per_step=(workers_last - workers_first) / steps,
     )
 
 
@@ -171,11 +219,15 @@ def main(args: Options) -> None:
         return
     threads = args.torch_threads
     default = TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, torch_threads=threads)
-    raws, parallels = [], []
+    raws, raw_cpus, parallels, parallel_cpus = [], [], [], []
 
     def measure_raw() -> None:
-        raws.append(raw_steps_per_second(args.env, args.raw_steps))
-        parallels.append(sum(raw_in_parallel(args.env, default.workers)))
+        raw = raw_stepping(args.env, args.raw_steps)
+        raws.append(raw.steps_per_second)
+        raw_cpus.append(raw.cpu_secs_per_step)
+        together = raw_in_parallel(args.env, default.workers)
+        parallels.append(sum(process.steps_per_second for process in together))
+        parallel_cpus.extend(process.cpu_secs_per_step for process in together)
 
     measure_raw()
     single = train_and_time(
@@ -185,6 +237,8 @@ def main(args: Options) -> None:
     vectorised = train_and_time(default)
     measure_raw()
     raw, parallel = sum(raws) / len(raws), sum(parallels) / len(parallels)
+    raw_cpu, parallel_cpu = sum(raw_cpus) / len(raw_cpus), sum(parallel_cpus) / len(parallel_cpus)
+    cores = usable_cores()
 
     print(
         f"env {args.env}, algo {args.algo}, {args.epochs} epochs of {default.steps_per_epoch} steps "
@@ -197,14 +251,27 @@ def main(args: Options) -> None:
         f"raw stepping, {default.workers} processes at once   : {parallel:8.0f} steps/s  ratio {parallel / raw:.2f}"
         f"  (runs: {', '.join(f'{r:.0f}' for r in parallels)}; the most {default.workers} workers can reach here)"
     )
-    for name, run in (
-        ("training, 1 env in-process", single),
-        (f"training, {default.num_envs} envs on {default.workers} workers (default)", vectorised),
-    ):
+    runs = (
+        ("1 env in-process", single),
+        (f"{default.num_envs} envs on {default.workers} workers (default)", vectorised),
+    )
+    for name, run in runs:
         print(
-            f"{name:45s}: {run.epoch_steps_per_second:8.0f} steps/s  ratio {run.epoch_steps_per_second / raw:.2f}"
+            f"{'training, ' + name:45s}: {run.epoch_steps_per_second:8.0f} steps/s  ratio {run.epoch_steps_per_second / raw:.2f}"
             f"  | roll-out alone {run.rollout_steps_per_second:6.0f} steps/s, ratio "
             f"{run.rollout_steps_per_second / raw:.2f} | update {run.update_secs_per_epoch:.2f} s per epoch"
+        )
+    print(
+        f"CPU per env step over whole epochs; raw stepping's: {raw_cpu * 1e3:.3f} ms alone, "
+        f"{parallel_cpu * 1e3:.3f} ms in {default.workers} processes at once"
+    )
+    for name, run in runs:
+        total_cpu = run.trainer_cpu_secs_per_step + run.worker_cpu_secs_per_step
+        bound = cores / total_cpu  # steps/s were every core busy all the time
+        print(
+            f"  {name:38s}: trainer {run.trainer_cpu_secs_per_step * 1e3:.3f} ms + workers "
+            f"{run.worker_cpu_secs_per_step * 1e3:.3f} ms; every one of {cores} cores busy throughout would give "
+            f"{bound:.0f} steps/s, ratio {bound / raw:.2f}"
         )
 
 

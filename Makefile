@@ -44,7 +44,7 @@ $(RUN)/run.rrd: | setup
 	$(BIN)/ppg-viz train --env HopperBulletEnv-v0 --total-steps 1000000 --no-viewer --no-control-room --no-open --out $(RUN) || { rm -f $@; exit 1; }
 
 bench: setup chromium $(RUN)/run.rrd
-	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 4
+	$(BIN)/python bench/throughput.py --env AntBulletEnv-v0 --epochs 5
 	$(BIN)/python bench/startup.py --env AntBulletEnv-v0 --runs 3
 	$(BIN)/python bench/grid_overhead.py --env HopperBulletEnv-v0 --epochs 5 --repeats 3
 	$(BIN)/python bench/grid_page.py --env HopperBulletEnv-v0 --every-secs 2 10 30 --repeats 1

@@ -219,7 +219,10 @@ def main(args: Options) -> None:
         return
     threads = args.torch_threads
     default = TrainConfig(env=args.env, algo=args.algo, epochs=args.epochs, torch_threads=threads)
-    raws, raw_cpus, parallels, parallel_cpus = [], [], [], []
+    raws: list[float] = []
+    raw_cpus: list[float] = []
+    parallels: list[float] = []
+    parallel_cpus: list[float] = []
 
     def measure_raw() -> None:
         raw = raw_stepping(args.env, args.raw_steps)

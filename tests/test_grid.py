@@ -111,9 +111,18 @@ def test_interrupted_grid_resumes_only_the_missing_runs(tmp_path: Path, signal_n
     out, epochs_total = tmp_path / "grid", 40
     # Enough epochs that the runs are still going when their processes end: after a SIGKILL of
     # the driver, Ray takes seconds to end its tasks, time enough for 10 tiny epochs (seen).
-    process = subprocess.Popen(
-        grid_args(out, epochs=epochs_total), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    # A grid started with SIGINT ignored keeps it ignored (Python leaves an inherited SIG_IGN, as
+    # nohup and a shell's background jobs rely on), and a test run started in the background
+    # hands SIG_IGN down to every process it starts (seen: the grid ran to its end and exited 0).
+    # Ctrl-C reaches a foreground process with SIGINT at its default: start the grid so. A handler
+    # of this process's own becomes the default in the child at exec.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        process = subprocess.Popen(
+            grid_args(out, epochs=epochs_total), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+    finally:
+        signal.signal(signal.SIGINT, previous)
     progress_files = lambda: [p for p in out.glob("runs/*/*/s*/progress.csv") if p.is_file()]  # noqa: E731
     wait_for(lambda: any(epochs_of(p.parent) >= 2 for p in progress_files()), "run with 2 epochs", 240, process)
     pids = [pid for p in progress_files() if (pid := task_pid(p.parent)) is not None]

@@ -80,6 +80,8 @@ def _random_step(env: Any) -> None:
 
 @dataclass(frozen=True)
 class Raw:
+    """One raw-stepping measurement (random actions, one env, one process)."""
+
     steps_per_second: float
     cpu_secs_per_step: float
     """This process's CPU seconds per step (one thread: the env's)."""
@@ -144,7 +146,8 @@ class Training:
 
 
 class CpuMeter(BaseObserver):
-    """The CPU times of this process and of its children (the env workers) at every epoch's end."""
+    """The CPU times of this process and of its children at every epoch's end: the env workers,
+    and multiprocessing's resource tracker, which idles."""
 
     def __init__(self) -> None:
         self.samples: list[tuple[float, float]] = []

@@ -43,14 +43,14 @@ class TerminalProgress(BaseObserver):
         self.stream.flush()
 
     def on_run_start(self, info: RunInfo) -> None:
-        self._total_epochs = info.total_epochs
+        self._total_epochs = info.total_epochs or 0  # the trainer always knows it
         self._start_epoch = info.start_epoch
         self._started = time.perf_counter()
         self._max_iterations = info.settings.max_iterations
         verb = "resuming" if info.start_epoch else "training"
         self._write(
-            f"{verb} {info.algo} on {info.env_id} (obs {info.obs_dim}, act {info.act_dim}), "
-            f"epochs {info.start_epoch}..{info.total_epochs - 1}, run folder {info.run_dir}"
+            f"{verb} {info.title} (obs {info.obs_dim}, act {info.act_dim}), "
+            f"epochs {info.start_epoch}..{self._total_epochs - 1}, run folder {info.run_dir}"
         )
 
     def on_iteration(self, record: IterationRecord) -> None:

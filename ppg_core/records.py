@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
@@ -30,22 +31,83 @@ def frozen_array(values: np.ndarray) -> np.ndarray:
     return array
 
 
+SnapshotPoints = Literal["iteration", "loss", "rollout", "tokens"]
+"""What a snapshot's points are (docs/recording.md, "What a run is"):
+
+- ``iteration``: the whole roll-out at the theta of one of Algorithm 1's policy iterations
+  (ppg-viz's own trainer, a full-batch step per iteration);
+- ``loss``: each sample once, at the (A, d) its minibatch's loss used (one pass assembles the cloud);
+- ``rollout``: the whole roll-out re-evaluated at the current theta, between a loop's minibatch steps;
+- ``tokens``: each completion token an LLM trainer's loss saw in one micro-batch (TRL's GRPO), at
+  the (A, d) the loss computed, classed under its own rule.
+"""
+
+SNAPSHOT_POINTS_MEANING: dict[SnapshotPoints, str] = {
+    "iteration": "the whole roll-out at the theta of one policy iteration (Algorithm 1)",
+    "loss": "as the loss saw them: each minibatch at its own theta, one pass assembles the cloud",
+    "rollout": "the whole roll-out re-evaluated under no_grad at the current theta",
+    "tokens": "each completion token one micro-batch's loss saw, at (A, d) as the loss computed them",
+}
+
+
+@dataclass(frozen=True)
+class Producer:
+    """What produced a run and what its snapshots mean: said once, at run start, by every producer.
+
+    ppg-viz's own trainer, a library's loop told through :mod:`ppg_viz.api` (Stable-Baselines3,
+    CleanRL, your own), and what comes next all fill this one record; a view reads from it
+    whether snapshots have ``pass`` and ``minibatch`` timelines, which rule clips, and what to
+    say of a cloud.
+    """
+
+    name: str
+    """``ppg-viz`` (the trainer), ``stable-baselines3``, ``cleanrl``, or a loop's own name."""
+    version: str
+    clip_rule: str
+    """The run's own rule by name (``ppg``, ``ppo``, ``none``: :data:`ppg_core.plane.CLIP_RULES`);
+    its bounds are the :class:`Settings` in force (``RunInfo.settings``, then each snapshot's)."""
+    points: SnapshotPoints
+    iteration: str
+    """What one step of the policy is, in words."""
+    advantage_normalisation: str
+    """How the advantages a snapshot's x shows were normalised, in words."""
+
+    @property
+    def minibatch_loop(self) -> bool:
+        """Snapshots between minibatch steps, with ``pass`` and ``minibatch`` timelines (schema 3 on)."""
+        return self.points != "iteration"
+
+    @property
+    def points_meaning(self) -> str:
+        return SNAPSHOT_POINTS_MEANING[self.points]
+
+
 @dataclass(frozen=True)
 class RunInfo:
     """Once, when the run starts (or resumes)."""
 
     config: dict[str, Any]
-    """The run's TrainConfig as a dict."""
-    algo: AlgorithmName
+    """The run's configuration as a dict (the trainer's TrainConfig; a library loop's own settings)."""
+    producer: Producer
     env_id: str
-    obs_dim: int
-    act_dim: int
-    total_epochs: int
     start_epoch: int
     """0 for a new run; the first epoch to run when resuming."""
     run_dir: str
     versions: dict[str, str]
     settings: Settings
+    algo: AlgorithmName | None = None
+    """The trainer's algorithm; None for a run the trainer did not produce (its rule is ``producer.clip_rule``)."""
+    obs_dim: int | None = None
+    """None where the producer does not say (a library's loop)."""
+    act_dim: int | None = None
+    total_epochs: int | None = None
+    """None where the producer does not know in advance."""
+
+    @property
+    def title(self) -> str:
+        """``ppg on HopperBulletEnv-v0``, ``ppo (cleanrl) on Pendulum-v1``."""
+        what = self.algo if self.algo is not None else f"{self.producer.clip_rule} ({self.producer.name})"
+        return f"{what} on {self.env_id}"
 
 
 @dataclass(frozen=True)
@@ -61,6 +123,10 @@ class EpochBatch:
     """``[N]`` int32, the sample's step inside its env's roll-out of this epoch."""
     episode_index: np.ndarray
     """``[N]`` int64, a run-wide episode number (unique over envs)."""
+    facts: Mapping[str, np.ndarray] | None = None
+    """``[N]`` per-point facts by name, shown when a point is selected, in place of the env,
+    step and episode (a token's text, its position, its completion's reward and group); None:
+    ``rollout_step``, ``env``, ``episode``."""
 
 
 @dataclass(frozen=True)
@@ -90,6 +156,15 @@ class IterationRecord:
     minibatch: int | None = None
     """For such a loop: the gradient steps of this roll-out taken when the snapshot's last
     points were evaluated."""
+    class_ids: np.ndarray | None = None
+    """``[N]`` :class:`ppg_core.plane.PointClass` ids under the producer's own rule, where its loss
+    decides them (TRL's: A > 0 strictly for a high clip, delta's two-sided clip); None: the
+    recorder classifies the points under the run's rule."""
+    note: str = ""
+    """What the plane says of this snapshot besides what it is (the on-policy case)."""
+    producer_scalars: Mapping[str, float] | None = None
+    """Scalars the producer adds to this snapshot, by entity path (a minibatch loop's
+    ``counts/outside_band``, ``counts/reference/*``, ``health/*``: docs/recording.md)."""
 
     @property
     def advantages(self) -> np.ndarray:
@@ -97,8 +172,8 @@ class IterationRecord:
 
 
 @dataclass(frozen=True)
-class EpochRecord:
-    """Once per epoch, after the value fit."""
+class RolloutRecord:
+    """Once per roll-out (an epoch), whoever produced the run: what every producer has."""
 
     epoch: int
     env_steps: int
@@ -108,7 +183,19 @@ class EpochRecord:
     """``[episodes]`` raw, unnormalised returns of the episodes that ended in this epoch."""
     episode_lengths: np.ndarray
     stop_iteration: int
-    """Policy steps taken this epoch (n if no early stop)."""
+    """Policy steps taken on this roll-out (the trainer's iterations, a loop's gradient steps)."""
+    wall_secs: float
+    """Since the run (or the resumed part) started."""
+
+    @property
+    def return_mean(self) -> float:
+        return float(self.episode_returns.mean()) if self.episode_returns.size else float("nan")
+
+
+@dataclass(frozen=True)
+class EpochRecord(RolloutRecord):
+    """ppg-viz's own trainer, once per epoch, after the value fit."""
+
     early_stopped: bool
     value_loss_before: float
     value_loss_after: float
@@ -121,14 +208,12 @@ class EpochRecord:
     kl_k1: float
     """At the end of the policy iterations."""
     kl_exact: float
-    clip_fraction: float
-    """Fraction of samples clipped under the run's own rule at the end."""
+    clipped_fraction: float
+    """Fraction of samples the run's own rule clips at the end (progress.csv's ``ClipFrac``)."""
     objective_before: float
     objective_after: float
     steps_per_second: float
     epoch_secs: float
-    wall_secs: float
-    """Since the run (or the resumed part) started."""
     rollout_secs: float
     """Of ``epoch_secs``: collecting the roll-out with pi_old (Algorithm 1, line 4)."""
     update_secs: float
@@ -146,9 +231,35 @@ class EpochRecord:
     ``robot_frames`` steps, on the epochs that record them (:mod:`ppg_core.sim`);
     None on the others or for an env without a probe."""
 
-    @property
-    def return_mean(self) -> float:
-        return float(self.episode_returns.mean()) if self.episode_returns.size else float("nan")
+
+@dataclass(frozen=True)
+class MinibatchRolloutRecord(RolloutRecord):
+    """A minibatch loop's roll-out told through :mod:`ppg_viz.api` (SB3, CleanRL, your own)."""
+
+    passes: int
+    """Passes over the roll-out completed (the library's "epochs")."""
+    outside_band_fraction: float
+    """Of the samples of every step: ``|r - 1| > eps`` whatever the sign of A (SB3's
+    ``clip_fraction``, CleanRL's ``clipfracs``); not the fraction the rule clips. NaN: no step."""
+    max_abs_d_first_step: float
+    """``max |d|`` at the roll-out's first step, where theta = theta_old (the health check)."""
+
+
+@dataclass(frozen=True)
+class TokenRolloutRecord(RolloutRecord):
+    """An LLM trainer's generation batch told through :mod:`ppg_viz.trl`: its episodes are its
+    completions (returns: their rewards, lengths: their tokens under the loss's mask)."""
+
+    passes: int
+    """Passes over the batch (TRL's ``num_iterations``) seen."""
+    tokens: int
+    """Points the loss saw over the batch's snapshots (tokens, or completions at sequence level)."""
+    clipped_low_fraction: float
+    """Of ``tokens``: clipped below (TRL's ``clip_ratio/low_mean``, over the whole batch)."""
+    clipped_high_fraction: float
+    """Of ``tokens``: clipped above (TRL's ``clip_ratio/high_mean``)."""
+    on_policy: bool
+    """pi_old was pi_theta for every snapshot: d = 0, the clip cannot act."""
 
 
 EventKind = Literal[
@@ -167,6 +278,7 @@ EventKind = Literal[
     "robot_view_lost",
     "robot_clip_cut",
     "health",
+    "on_policy",
 ]
 
 
@@ -292,7 +404,7 @@ class QueuedObserver(BaseObserver):
             self.dropped += 1
             self._unreported_drops += 1
 
-    def on_epoch(self, record: EpochRecord) -> None:
+    def on_epoch(self, record: RolloutRecord) -> None:  # any producer's (the trainer's, TRL's)
         self._put_always("on_epoch", record)
 
     def on_event(self, record: EventRecord) -> None:

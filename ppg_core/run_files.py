@@ -31,7 +31,6 @@ import csv
 import errno
 import io
 import json
-import math
 import os
 from collections.abc import Iterator
 from dataclasses import asdict
@@ -40,33 +39,12 @@ from pathlib import Path
 from typing import Any
 
 from ppg_core.config import ConfigError, TrainConfig
-from ppg_core.records import EpochRecord, EventRecord
+from ppg_core.progress_tables import TIMING_COLUMNS, TRAINER_COLUMNS, TRAINER_TABLE, ProgressTable
+from ppg_core.records import EventRecord, RolloutRecord
 
 CHECKPOINT_FORMAT = 1
 
-PROGRESS_COLUMNS = (
-    "Epoch",
-    "AverageEpRet",
-    "StdEpRet",
-    "MaxEpRet",
-    "MinEpRet",
-    "EpLen",
-    "Episodes",
-    "TotalEnvInteracts",
-    "LossPi",
-    "DeltaLossPi",
-    "LossV",
-    "DeltaLossV",
-    "Entropy",
-    "KL",
-    "KLExact",
-    "ClipFrac",
-    "StopIter",
-    "EarlyStopped",
-    "PolicyStd",
-    "ExplainedVariance",
-)
-TIMING_COLUMNS = ("Epoch", "Time", "EpochSecs", "StepsPerSecond", "RolloutSecs", "UpdateSecs", "PolicySecs", "ValueSecs")
+PROGRESS_COLUMNS = TRAINER_COLUMNS
 _OLDER_TIMING_WIDTH = 4
 """timing.csv's rows before it had the phase columns: a resume keeps them."""
 
@@ -107,48 +85,13 @@ def default_run_dir(config: TrainConfig, root: Path = Path("runs")) -> Path:
     return candidate
 
 
-def _fmt(value: float | int | bool) -> str:
-    if isinstance(value, bool):
-        return str(int(value))
-    if isinstance(value, int):
-        return str(value)
-    return "nan" if math.isnan(value) else repr(float(value) + 0.0)  # + 0.0: no "-0.0"
-
-
-def progress_row(record: EpochRecord) -> list[str]:
-    returns, lengths = record.episode_returns, record.episode_lengths
-    has_episodes = returns.size > 0
-    nan = float("nan")
-    values: list[float | int | bool] = [
-        record.epoch,
-        float(returns.mean()) if has_episodes else nan,
-        float(returns.std()) if has_episodes else nan,
-        float(returns.max()) if has_episodes else nan,
-        float(returns.min()) if has_episodes else nan,
-        float(lengths.mean()) if has_episodes else nan,
-        int(returns.size),
-        record.env_steps,
-        -record.objective_before,
-        -(record.objective_after - record.objective_before),
-        record.value_loss_before,
-        record.value_loss_after - record.value_loss_before,
-        record.entropy,
-        record.kl_k1,
-        record.kl_exact,
-        record.clip_fraction,
-        record.stop_iteration,
-        record.early_stopped,
-        record.policy_std,
-        record.explained_variance,
-    ]
-    return [_fmt(value) for value in values]
-
-
 class RunFiles:
     """Owns one run folder. Create with :meth:`create` (new run) or :meth:`open` (resume)."""
 
-    def __init__(self, run_dir: Path) -> None:
+    def __init__(self, run_dir: Path, table: ProgressTable = TRAINER_TABLE) -> None:
         self.run_dir = run_dir
+        self.table = table
+        """The producer's progress.csv (and timing.csv): :mod:`ppg_core.progress_tables`."""
         self.checkpoint_dir = run_dir / "checkpoints"
         self.checkpoint_epochs_done: int | None = None
         """Epochs ``checkpoints/last.pt`` holds, once this object saved or loaded it (for errors)."""
@@ -164,14 +107,22 @@ class RunFiles:
             raise ConfigError(
                 f"--out {run_dir} exists and is not empty: pick a new folder, or continue that run with --resume {run_dir}"
             )
-        files = cls(run_dir)
-        with files._writing(run_dir):
-            run_dir.mkdir(parents=True, exist_ok=True)
+        files = cls.create_folder(run_dir, {"config": config.to_dict(), "versions": versions})
         with files._writing(files.checkpoint_dir):
             files.checkpoint_dir.mkdir()
-        files.write_config(config, versions)
-        files._write_atomically(run_dir / "progress.csv", _csv_line(PROGRESS_COLUMNS))
-        files._write_atomically(run_dir / "timing.csv", _csv_line(TIMING_COLUMNS))
+        return files
+
+    @classmethod
+    def create_folder(cls, run_dir: Path, config_json: dict[str, Any], table: ProgressTable = TRAINER_TABLE) -> RunFiles:
+        """A new run folder of any producer: ``config.json`` and the table's CSV headers, each
+        written whole. The folder must be new or empty (callers refuse an existing one first)."""
+        files = cls(run_dir, table)
+        with files._writing(run_dir):
+            run_dir.mkdir(parents=True, exist_ok=True)
+        files._write_atomically(run_dir / "config.json", json.dumps(config_json, indent=2, default=str).encode())
+        files._write_atomically(run_dir / "progress.csv", _csv_line(table.columns))
+        if table.timing_columns is not None:
+            files._write_atomically(run_dir / "timing.csv", _csv_line(table.timing_columns))
         return files
 
     @classmethod
@@ -193,17 +144,14 @@ class RunFiles:
 
     # ---- per-epoch files -------------------------------------------------------------------
 
-    def append_epoch(self, record: EpochRecord) -> None:
-        """One row to progress.csv and one to timing.csv, both or neither."""
+    def append_epoch(self, record: RolloutRecord) -> None:
+        """One row to progress.csv and, where the producer has one, one to timing.csv: both or neither."""
         progress = self.run_dir / "progress.csv"
-        size_before = self._append_whole(progress, _csv_line(progress_row(record)))
-        timing = [
-            str(record.epoch),
-            *map(_fmt, (record.wall_secs, record.epoch_secs, record.steps_per_second)),
-            *map(_fmt, (record.rollout_secs, record.update_secs, record.policy_secs, record.value_secs)),
-        ]
+        size_before = self._append_whole(progress, _csv_line(self.table.row(record)))
+        if self.table.timing_row is None:
+            return
         try:
-            timing_size_before = self._append_whole(self.run_dir / "timing.csv", _csv_line(timing))
+            timing_size_before = self._append_whole(self.run_dir / "timing.csv", _csv_line(self.table.timing_row(record)))
         except RunFolderError:
             _cut_back(progress, size_before)
             raise
@@ -221,7 +169,7 @@ class RunFiles:
         run rather than in an epoch's work (resumes, a worker's death, a lost live view, a
         NaN guard) is not redone, so it stays.
         """
-        for name, columns in (("progress.csv", PROGRESS_COLUMNS), ("timing.csv", TIMING_COLUMNS)):
+        for name, columns in (("progress.csv", TRAINER_COLUMNS), ("timing.csv", TIMING_COLUMNS)):
             path = self.run_dir / name
             if not path.exists():
                 continue

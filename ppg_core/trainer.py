@@ -9,10 +9,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
-import importlib.metadata
 import logging
-import math
-import queue
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,22 +30,23 @@ from ppg_core.checkpoints import (
 )
 from ppg_core.config import TrainConfig
 from ppg_core.control import Control
-from ppg_core.diagnostics import PlaneStatistics
 from ppg_core.envs import DEFAULT_TOTAL_STEPS, env_family, env_spaces
-from ppg_core.epoch_batch import TrainingBatch, explained_variance, prepare_batch
-from ppg_core.networks import ValueFunction, adam, build_policy, set_learning_rate
+from ppg_core.epoch_batch import TrainingBatch, prepare_batch
+from ppg_core.epoch_update import epoch_record, timed_value_fit
+from ppg_core.networks import GaussianPolicy, ValueFunction, adam, build_policy, set_learning_rate
 from ppg_core.policy_update import PolicyUpdate, Snapshot, as_numpy, policy_iterations
+from ppg_core.producers import package_versions, trainer_producer
 from ppg_core.records import (
-    EpochRecord,
     EventKind,
     EventRecord,
     IterationRecord,
     Observer,
     RunInfo,
     Settings,
-    frozen_array,
 )
 from ppg_core.rollout import EpisodeTracker, NonFiniteError, collect_rollout
+from ppg_core.run_envs import new_envs, start_envs
+from ppg_core.run_events import RunEvents
 from ppg_core.run_files import RunFiles, RunFolderError
 from ppg_core.vector_env import EnvWorkerDied, VectorEnv
 
@@ -65,17 +63,78 @@ class RunResult:
     reason: str = ""
 
 
-def package_versions() -> dict[str, str]:
-    versions = {}
-    for name in ("ppg-viz", "torch", "numpy", "gymnasium", "pybullet", "pybullet-envs-gymnasium", "mujoco"):
-        try:
-            versions[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
+class TrainerState:
+    """What a :class:`Trainer` holds between epochs, and how it tells of it: its networks'
+    optimizers, what a checkpoint saves and restores, and its observers and events."""
+
+    config: TrainConfig
+    policy: GaussianPolicy
+    value: ValueFunction
+    settings: Settings
+    files: RunFiles
+    events: RunEvents
+    epoch: int
+    update: int
+    env_steps: int
+    episodes_started: np.ndarray | None
+    env_position: EnvPosition | None
+    _optimizers: concurrent.futures.Future[tuple[torch.optim.Adam, torch.optim.Adam]]
+
+    @property
+    def policy_optimizer(self) -> torch.optim.Adam:
+        return self._optimizers.result()[0]
+
+    @property
+    def value_optimizer(self) -> torch.optim.Adam:
+        return self._optimizers.result()[1]
+
+    # ---- checkpoints -----------------------------------------------------------------------
+
+    @property
+    def learners(self) -> Learners:
+        return Learners(self.policy, self.value, self.policy_optimizer, self.value_optimizer)
+
+    @property
+    def progress(self) -> Progress:
+        return Progress(self.epoch, self.update, self.env_steps, self.episodes_started, self.env_position)
+
+    def _restore(self) -> None:
+        progress, self.settings = restore_checkpoint(
+            self.files.load_checkpoint(), self.config, self.learners, run_dir=self.files.run_dir
+        )
+        self.epoch, self.update, self.env_steps = progress.epochs_done, progress.updates_done, progress.env_steps
+        self.episodes_started = progress.episodes_started
+        self.env_position = progress.envs
+
+    # ---- telling observers (:class:`ppg_core.run_events.RunEvents`) --------------------------
+
+    def _tell(self, method: str, *record: object) -> None:
+        self.events.tell(method, *record)
+
+    def _event(self, kind: EventKind, message: str, iteration: int = 0, *, epoch: int | None = None) -> None:
+        self.events.event(EventRecord(self.update, self.epoch if epoch is None else epoch, iteration, kind, message))
+
+    def note(self, kind: EventKind, message: str) -> None:
+        """Record an event that happened to a part of the app (a lost live view), from any
+        thread: it joins the run's events between epochs, and at the run's end."""
+        self.events.note(kind, message)
+
+    def _record_notes(self) -> None:
+        for kind, message in self.events.take_notes():
+            self._event(kind, message)
+
+    def kept(self) -> str:
+        """What the run folder keeps for ``--resume``, said in words (for a stop's message).
+
+        Before the first epoch ended there is no checkpoint, so naming a kept epoch
+        (``epoch -1``) would be false, and ``--resume`` would refuse the folder.
+        """
+        if self.epoch == 0:
+            return "no epoch finished, nothing kept (nothing to resume: start it again with a new --out)"
+        return f"checkpoints/last.pt keeps epoch {self.epoch - 1}"
 
 
-class Trainer:
+class Trainer(TrainerState):
     """Runs one training run in a run folder. Create it, then call :meth:`run`.
 
     Args:
@@ -115,12 +174,12 @@ class Trainer:
         if not resume:
             self.files = RunFiles.create(run_dir, config, self.versions)
             # The env workers make their envs while this process builds its networks.
-            self._starting_envs = self._new_envs(wait=False)
+            self._starting_envs = new_envs(config, self.epoch, wait=False)
         try:
             torch.manual_seed(config.seed)
             self.policy = build_policy(config.policy_spec, self.obs_dim, self.act_dim)
             self.value = ValueFunction(self.obs_dim, config.hidden_sizes, config.activation)
-            self._optimizers = self._build_optimizers()
+            self._optimizers = build_optimizers(config, self.policy, self.value)
             if resume:
                 self.files = RunFiles(run_dir)
                 self._restore()
@@ -132,88 +191,7 @@ class Trainer:
             raise
         self.resumed = resume
         self.control.attach(self.settings)
-        self._notes: queue.SimpleQueue[tuple[EventKind, str]] = queue.SimpleQueue()
-        self._failed_observers: set[tuple[int, str]] = set()
-        """(observer, method) pairs that raised and were said once (:meth:`_tell`)."""
-
-    def _build_optimizers(self) -> concurrent.futures.Future[tuple[torch.optim.Adam, torch.optim.Adam]]:
-        """The policy's and the value function's Adam, built on a thread of their own.
-
-        Why: a process's first stock optimizer imports ``torch._dynamo`` (each ``step`` needs it),
-        over a second of the run's start-up (docs/benchmarks.md), and in Algorithm 1 nothing
-        uses an optimizer before the first roll-out has ended: the roll-out acts with the policy
-        alone. So the import overlaps the env workers' start and the first roll-out. Building an
-        optimizer draws no random numbers and runs no kernel, so the run is the same either way;
-        :attr:`policy_optimizer` and :attr:`value_optimizer` wait for it.
-        """
-        config, policy, value = self.config, self.policy, self.value
-
-        def build() -> tuple[torch.optim.Adam, torch.optim.Adam]:
-            return adam(policy.parameters(), lr=config.pi_lr), adam(value.parameters(), lr=config.vf_lr)
-
-        builder = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="optimizers")
-        try:
-            return builder.submit(build)
-        finally:
-            builder.shutdown(wait=False)
-
-    @property
-    def policy_optimizer(self) -> torch.optim.Adam:
-        return self._optimizers.result()[0]
-
-    @property
-    def value_optimizer(self) -> torch.optim.Adam:
-        return self._optimizers.result()[1]
-
-    # ---- checkpoints -----------------------------------------------------------------------
-
-    @property
-    def learners(self) -> Learners:
-        return Learners(self.policy, self.value, self.policy_optimizer, self.value_optimizer)
-
-    @property
-    def progress(self) -> Progress:
-        return Progress(self.epoch, self.update, self.env_steps, self.episodes_started, self.env_position)
-
-    def _restore(self) -> None:
-        progress, self.settings = restore_checkpoint(
-            self.files.load_checkpoint(), self.config, self.learners, run_dir=self.files.run_dir
-        )
-        self.epoch, self.update, self.env_steps = progress.epochs_done, progress.updates_done, progress.env_steps
-        self.episodes_started = progress.episodes_started
-        self.env_position = progress.envs
-
-    # ---- telling observers -----------------------------------------------------------------
-
-    def _tell(self, method: str, *record: object) -> None:
-        """Call ``method`` of every observer. An observer watches and never ends a run: one that
-        raises is said in one line (once per observer and method, on the ``ppg_core`` logger)
-        and training goes on; the others are still told."""
-        for observer in self.observers:
-            try:
-                getattr(observer, method)(*record)
-            except Exception as error:
-                key = (id(observer), method)
-                if key not in self._failed_observers:
-                    self._failed_observers.add(key)
-                    logger.warning(
-                        "observer %s failed in %s (%s: %s); training goes on without it there",
-                        type(observer).__name__, method, type(error).__name__, error,
-                    )  # fmt: skip
-
-    def _event(self, kind: EventKind, message: str, iteration: int = 0, *, epoch: int | None = None) -> None:
-        event = EventRecord(self.update, self.epoch if epoch is None else epoch, iteration, kind, message)
-        self.files.append_event(event)
-        self._tell("on_event", event)
-
-    def note(self, kind: EventKind, message: str) -> None:
-        """Record an event that happened to a part of the app (a lost live view), from any
-        thread: it joins the run's events between epochs, and at the run's end."""
-        self._notes.put((kind, message))
-
-    def _record_notes(self) -> None:
-        while not self._notes.empty():
-            self._event(*self._notes.get())
+        self.events = RunEvents(self.observers, self.files)
 
     # ---- the loop --------------------------------------------------------------------------
 
@@ -223,6 +201,7 @@ class Trainer:
         torch.set_num_threads(config.torch_threads)
         info = RunInfo(
             config=config.to_dict(),
+            producer=trainer_producer(config.algo, self.versions.get("ppg-viz", "unknown")),
             algo=config.algo,
             env_id=config.env,
             obs_dim=self.obs_dim,
@@ -240,7 +219,12 @@ class Trainer:
         started = time.perf_counter()
         value_fitter = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="value-fit")
         try:
-            envs, tracker = self._start_envs()  # in here: a worker that dies starting is said like any other
+            # In here: a worker that dies starting is said like any other.
+            starting, self._starting_envs = self._starting_envs, None
+            envs, tracker = start_envs(
+                self.config, epoch=self.epoch, env_steps=self.env_steps, position=self.env_position,
+                episodes_started=self.episodes_started, starting=starting, resumed=self.resumed, event=self._event,
+            )  # fmt: skip
             observations = envs.first_observations
             while self.epoch < self.total_epochs:
                 self._apply_control()
@@ -272,69 +256,6 @@ class Trainer:
             self._record_notes()  # what the observers said while ending
         return RunResult(status, self.epoch, self.files.run_dir, reason)
 
-    def _start_envs(self) -> tuple[VectorEnv, EpisodeTracker]:
-        """The envs and their episodes in flight: new, or where the checkpoint left them.
-
-        A resume replays every env's episode so far in a new env (:class:`ppg_core.vector_env.EnvReplay`)
-        and checks that it comes back to the observation the checkpoint saved: then the run
-        goes on exactly as if it had never stopped. An env that does not come back (its
-        dynamics are not deterministic) goes on from where the replay left it, and an event
-        says the run resumed inexactly.
-        """
-        config = self.config
-        position = self.env_position
-        where = f"resumed at epoch {self.epoch} ({self.env_steps} env steps) from checkpoints/last.pt"
-        if position is None:
-            envs, self._starting_envs = self._starting_envs or self._new_envs(wait=False), None
-            envs.wait_until_ready()
-            if self.resumed:
-                self._event("resume", where)
-                self._event(
-                    "resume_inexact",
-                    "checkpoints/last.pt holds no env state (an older ppg-viz wrote it): the envs restart "
-                    "with new episodes, so the run goes on as a different run",
-                )
-            return envs, EpisodeTracker(config.num_envs, episodes_started=self.episodes_started)
-        replays = position.replays
-        envs = VectorEnv(
-            config.env, config.max_episode_steps, [replay.seed for replay in replays],
-            workers=config.workers, replays=replays,
-        )  # fmt: skip
-        differ = envs.not_restored
-        if differ:
-            self._event("resume", where)
-            self._event(
-                "resume_inexact",
-                f"{config.env}: replaying the episode in flight did not bring env {', '.join(map(str, differ))} "
-                "back to its saved observation (its dynamics are not deterministic); the run goes on from "
-                "where the replay left it, so it is not the uninterrupted run",
-            )
-        else:
-            self._event("resume", f"{where}, exactly: every env replayed to where it stood")
-        tracker = EpisodeTracker(
-            config.num_envs, self.episodes_started, position.episode_returns, position.episode_lengths
-        )
-        return envs, tracker
-
-    def _new_envs(self, *, wait: bool) -> VectorEnv:
-        """New envs (no episode in flight to bring back), started at :attr:`epoch`."""
-        config = self.config
-        # Env seeds depend on the epoch the envs start at, so even a restart is reproducible.
-        seeds = np.random.SeedSequence([config.seed, self.epoch]).generate_state(config.num_envs).tolist()
-        return VectorEnv(
-            config.env, config.max_episode_steps, [int(seed) for seed in seeds], workers=config.workers, wait=wait
-        )
-
-    def kept(self) -> str:
-        """What the run folder keeps for ``--resume``, said in words (for a stop's message).
-
-        Before the first epoch ended there is no checkpoint, so naming a kept epoch
-        (``epoch -1``) would be false, and ``--resume`` would refuse the folder.
-        """
-        if self.epoch == 0:
-            return "no epoch finished, nothing kept (nothing to resume: start it again with a new --out)"
-        return f"checkpoints/last.pt keeps epoch {self.epoch - 1}"
-
     def _apply_control(self) -> None:
         self._record_notes()
         new = self.control.take_settings(self.settings)
@@ -365,8 +286,7 @@ class Trainer:
             envs.record_states(config.robot_frames)  # for the robot clips: cheap, and off the render path
         rollout = collect_rollout(envs, self.policy, observations, tracker, config.steps_per_env, rng)
         rollout_done = time.perf_counter()
-        steps = rollout.rewards.size
-        self.env_steps += steps
+        self.env_steps += rollout.rewards.size
         batch = prepare_batch(
             rollout, self.value, epoch=self.epoch, gamma=config.gamma, gae_lambda=config.gae_lambda
         )
@@ -375,54 +295,28 @@ class Trainer:
         # it runs beside them in a thread of its own: torch lets go of the GIL in its kernels,
         # so on two cores the update takes about as long as the longer of the two. Each op
         # runs whole in the thread that calls it (one intra-op thread), so every number is
-        # the one the two would give done in turn. One thread for the whole run: with a new
-        # one each epoch the trainer held 40-60 MB more over a 1M-step soak (docs/benchmarks.md).
-        value_fit = value_fitter.submit(self._timed_value_fit, batch)
+        # the one the two would give done in turn (tests/test_reproducibility.py). One thread
+        # for the whole run: a new one each epoch grows the trainer's memory (bench/soak.py).
+        value_fit = value_fitter.submit(
+            timed_value_fit, self.value, self.value_optimizer, batch, config.value_iterations, self.epoch
+        )
         try:
             update = self._policy_iterations(batch)
         except BaseException:
             concurrent.futures.wait([value_fit])  # no epoch goes on, or ends, under a running fit
             raise
         policy_secs = time.perf_counter() - rollout_done
-        (value_before, value_after, value_steps), value_secs = value_fit.result()
-        iterations, early, first, last = update.steps, update.early_stopped, update.first, update.last
+        value_fit.result()
         update_done = time.perf_counter()
 
         self.epoch += 1
         self.episodes_started = tracker.episodes_started.copy()
         self.env_position = EnvPosition(envs.replays(), tracker.returns.copy(), tracker.lengths.copy())
-        epoch_secs = time.perf_counter() - epoch_started
-        record = EpochRecord(
-            epoch=self.epoch - 1,
-            env_steps=self.env_steps,
-            last_update=self.update - 1,
-            episode_returns=frozen_array(rollout.episode_returns),
-            episode_lengths=frozen_array(rollout.episode_lengths),
-            stop_iteration=iterations,
-            early_stopped=early,
-            value_loss_before=value_before,
-            value_loss_after=value_after,
-            value_steps=value_steps,
-            explained_variance=explained_variance(batch.values, batch.returns.numpy()),
-            policy_std=float(torch.exp(self.policy.log_std.detach()).mean()),
-            entropy=last.entropy,
-            kl_k1=last.kl_k1,
-            kl_exact=last.kl_exact,
-            clip_fraction=self._clip_fraction(last),
-            objective_before=first.objective,
-            objective_after=last.objective,
-            steps_per_second=steps / epoch_secs,
-            epoch_secs=epoch_secs,
-            wall_secs=time.perf_counter() - started,
-            rollout_secs=rollout_done - epoch_started,
-            update_secs=update_done - rollout_done,
-            policy_secs=policy_secs,
-            value_secs=value_secs,
-            policy_state={
-                name: frozen_array(value.detach().numpy().copy()) for name, value in self.policy.state_dict().items()
-            },
-            simulator_states=None if rollout.simulator_states is None else frozen_array(rollout.simulator_states),
-        )
+        record = epoch_record(
+            self.epoch - 1, self.env_steps, self.update - 1, rollout, batch, update,
+            value_fit.result(), self.policy, algorithm(config.algo).clip_rule,
+            times=(epoch_started, rollout_done, policy_secs, update_done, started),
+        )  # fmt: skip
         self.files.append_epoch(record)
         numbered = self.epoch % config.checkpoint_every == 0 or self.epoch == self.total_epochs
         path = self.files.save_checkpoint(
@@ -438,10 +332,6 @@ class Trainer:
             )
         self._tell("on_epoch", record)
         return rollout.last_observations
-
-    def _clip_fraction(self, stats: PlaneStatistics) -> float:
-        upper, lower = stats.counts.clipped(algorithm(self.config.algo).clip_rule)
-        return (upper + lower) / stats.counts.total
 
     def _policy_iterations(self, batch: TrainingBatch) -> PolicyUpdate:
         """Lines 7-13, with a record to every observer per snapshot and the pause boundary between."""
@@ -489,23 +379,24 @@ class Trainer:
             between_iterations=lambda: self.control.wait_at("iteration"),
         )
 
-    def _timed_value_fit(self, batch: TrainingBatch) -> tuple[tuple[float, float, int], float]:
-        started = time.perf_counter()
-        fitted = self._fit_value(batch)
-        return fitted, time.perf_counter() - started
 
-    def _fit_value(self, batch: TrainingBatch) -> tuple[float, float, int]:
-        """Line 15: all value steps of MSE to the rewards-to-go, also after an early stop."""
-        loss_before = float(np.mean((batch.values - batch.returns.numpy()) ** 2))
-        steps_taken = 0
-        for _ in range(self.config.value_iterations):
-            loss = (self.value(batch.observations) - batch.returns).square().mean()
-            self.value_optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.value_optimizer.step()
-            steps_taken += 1
-        with torch.no_grad():
-            loss_after = float((self.value(batch.observations) - batch.returns).square().mean())
-        if not math.isfinite(loss_after):
-            raise NonFiniteError(f"the value loss is {loss_after} at epoch {self.epoch}")
-        return loss_before, loss_after, steps_taken
+def build_optimizers(
+    config: TrainConfig, policy: torch.nn.Module, value: torch.nn.Module
+) -> concurrent.futures.Future[tuple[torch.optim.Adam, torch.optim.Adam]]:
+    """The policy's and the value function's Adam, built on a thread of their own.
+
+    Why: a process's first stock optimizer imports ``torch._dynamo`` (each ``step`` needs it),
+    over a second of the run's start-up (docs/benchmarks.md), and in Algorithm 1 nothing
+    uses an optimizer before the first roll-out has ended: the roll-out acts with the policy
+    alone. So the import overlaps the env workers' start and the first roll-out. Building an
+    optimizer draws no random numbers and runs no kernel, so the run is the same either way;
+    :attr:`Trainer.policy_optimizer` and :attr:`Trainer.value_optimizer` wait for it.
+    """
+    def build() -> tuple[torch.optim.Adam, torch.optim.Adam]:
+        return adam(policy.parameters(), lr=config.pi_lr), adam(value.parameters(), lr=config.vf_lr)
+
+    builder = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="optimizers")
+    try:
+        return builder.submit(build)
+    finally:
+        builder.shutdown(wait=False)

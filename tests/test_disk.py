@@ -110,7 +110,7 @@ def record(epoch: int) -> EpochRecord:
         entropy=0.9189385332046727,
         kl_k1=1e-3,
         kl_exact=1.1e-3,
-        clip_fraction=0.0,
+        clipped_fraction=0.0,
         objective_before=0.0,
         objective_after=0.012345678901234,
         steps_per_second=1234.5,
@@ -381,3 +381,33 @@ def test_ppg_viz_train_on_a_folder_it_cannot_write_at_start_up_exits_4(disk: Pat
         for fragment in fragments:
             assert fragment in lines[0], lines[0]
     assert not (disk / "new").exists()
+
+
+def test_a_plane_logger_whose_disk_fills_stops_recording_in_one_line_and_the_loop_goes_on(
+    disk: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """A library's loop writes its folder through the same RunFiles and streams: a full disk
+    stops the recording with one line, never the user's training (nothing raises, nothing
+    waits on rerun's failed file sink), and progress.csv keeps whole rows."""
+    import torch
+
+    import ppg_viz
+    from ppg_core.progress_tables import MINIBATCH_COLUMNS
+
+    plane = ppg_viz.PlaneLogger(disk / "run", clip_range=0.2, source="custom")
+    generator = torch.Generator().manual_seed(0)
+    started = time.monotonic()
+    for rollout in range(5):
+        if rollout == 2:
+            fill(disk)
+        advantages, old = torch.randn(64, generator=generator), torch.randn(64, generator=generator)
+        plane.rollout(advantages=advantages, log_prob_old=old)  # the loop goes on: nothing raises
+        for indices in torch.arange(64).split(16):
+            plane.step(indices=indices, advantages=advantages[indices], log_prob=old[indices])
+    plane.close()
+    assert time.monotonic() - started < 60, "the logger waited on the full disk"
+    assert plane.stopped_because is not None and plane.stopped_because.startswith(f"run folder {disk / 'run'}: ")
+    said = [line for line in capfd.readouterr().err.splitlines() if line.startswith("ppg-viz: recording stopped")]
+    assert len(said) == 1 and "training goes on" in said[0], said
+    rows = assert_whole_rows(disk / "run" / "progress.csv", MINIBATCH_COLUMNS)
+    assert [row[0] for row in rows[1:]] == [str(epoch) for epoch in range(len(rows) - 1)] and len(rows) >= 3

@@ -119,7 +119,7 @@ class PlaneFileWriter(BaseObserver):
         self._last: IterationRecord | None = None
 
     def on_run_start(self, info: RunInfo) -> None:
-        self._algo = info.algo
+        self._algo = info.algo or info.producer.clip_rule
 
     def on_iteration(self, record: IterationRecord) -> None:
         self._last = record  # the epoch's last one is its final snapshot (after the last step)

@@ -124,11 +124,11 @@ class ControlRoom(ViserPage, BaseObserver):
     # thread: drawing and listing the run folder never hold up training (the Observer contract).
 
     def on_run_start(self, info: RunInfo) -> None:
-        self._algo = info.algo
+        self._algo = info.algo or info.producer.clip_rule
         self._work.put(lambda: self._show_run(info))
 
     def _show_run(self, info: RunInfo) -> None:
-        self.title.content = f"## {info.algo} on {info.env_id}\nrun folder `{info.run_dir}`"
+        self.title.content = f"## {info.title}\nrun folder `{info.run_dir}`"
         self.form.show(info.settings)
         if self.lab is None:
             with self.lab_tab:

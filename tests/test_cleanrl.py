@@ -1,135 +1,26 @@
-"""CleanRL's ``ppo_continuous_action.py`` with docs/integrations.md's four lines.
+"""CleanRL's ``ppo_continuous_action.py`` with docs/integrations.md's four lines (tests/cleanrl_loop.py).
 
-The loop below keeps CleanRL's structure and names (time-major buffers flattened into
-``b_*``, per-minibatch advantage normalisation, ``logratio = newlogprob - b_logprobs[mb_inds]``,
-the k3 ``approx_kl`` and the once-per-epoch target-KL stop), shortened to a test's size, on a
-real gymnasium env. The lines marked ``# ppg-viz`` are the documented ones. The test checks
-the recording against what the loop itself computed, bit for bit (one process, the same
-float32 values: any CPU).
+The tests check the recording against what the loop itself computed, bit for bit (one
+process, the same float32 values: any CPU), and that a script which never closes its logger,
+or is interrupted mid-pass, keeps in run.rrd everything it told.
 """
 
 from __future__ import annotations
 
+import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from torch import nn
-from torch.distributions.normal import Normal
 
-import ppg_viz
 from ppg_viz.rerun.rrd import read_run
 
-NUM_ENVS, NUM_STEPS, NUM_MINIBATCHES, UPDATE_EPOCHS, ITERATIONS = 2, 128, 4, 3, 3
-CLIP_COEF, TARGET_KL = 0.2, None
-
-
-def layer_init(layer: nn.Linear, std: float = np.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
-    torch.nn.init.orthogonal_(layer.weight, std)
-    torch.nn.init.constant_(layer.bias, bias_const)
-    return layer
-
-
-class Agent(nn.Module):
-    def __init__(self, envs: gym.vector.VectorEnv) -> None:
-        super().__init__()
-        obs, act = np.prod(envs.single_observation_space.shape), np.prod(envs.single_action_space.shape)
-        self.critic = nn.Sequential(layer_init(nn.Linear(obs, 64)), nn.Tanh(), layer_init(nn.Linear(64, 1), std=1.0))
-        self.actor_mean = nn.Sequential(
-            layer_init(nn.Linear(obs, 64)), nn.Tanh(), layer_init(nn.Linear(64, act), std=0.01)
-        )
-        self.actor_logstd = nn.Parameter(torch.zeros(1, act))
-
-    def get_value(self, x: torch.Tensor) -> torch.Tensor:
-        return self.critic(x)
-
-    def get_action_and_value(self, x: torch.Tensor, action: torch.Tensor | None = None):
-        action_mean = self.actor_mean(x)
-        probs = Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
-        if action is None:
-            action = probs.sample()
-        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
-
-
-def cleanrl_ppo(run_dir: Path, seen: dict[str, list]) -> None:
-    torch.manual_seed(1)
-    envs = gym.vector.SyncVectorEnv(
-        [lambda: gym.wrappers.RecordEpisodeStatistics(gym.make("Pendulum-v1")) for _ in range(NUM_ENVS)]
-    )
-    agent = Agent(envs)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=3e-3, eps=1e-5)
-    plane = ppg_viz.PlaneLogger(run_dir, clip_range=CLIP_COEF, target_kl=TARGET_KL, source="cleanrl")  # ppg-viz
-    batch_size = NUM_ENVS * NUM_STEPS
-    minibatch_size = batch_size // NUM_MINIBATCHES
-    obs = torch.zeros((NUM_STEPS, NUM_ENVS, *envs.single_observation_space.shape))
-    actions = torch.zeros((NUM_STEPS, NUM_ENVS, *envs.single_action_space.shape))
-    logprobs, rewards, dones, values = (torch.zeros((NUM_STEPS, NUM_ENVS)) for _ in range(4))
-    global_step = 0
-    next_obs, _ = envs.reset(seed=1)
-    next_obs, next_done = torch.Tensor(next_obs), torch.zeros(NUM_ENVS)
-    for _iteration in range(ITERATIONS):
-        for step in range(NUM_STEPS):
-            global_step += NUM_ENVS
-            obs[step], dones[step] = next_obs, next_done
-            with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs)
-                values[step] = value.flatten()
-            actions[step], logprobs[step] = action, logprob
-            next_obs, reward, terminations, truncations, infos = envs.step(action.cpu().numpy())
-            next_done = np.logical_or(terminations, truncations)
-            rewards[step] = torch.tensor(reward).view(-1)
-            next_obs, next_done = torch.Tensor(next_obs), torch.Tensor(next_done)
-            if "episode" in infos:
-                for index in np.flatnonzero(infos["_episode"]):
-                    plane.episode(infos["episode"]["r"][index], infos["episode"]["l"][index])  # ppg-viz
-        with torch.no_grad():
-            next_value = agent.get_value(next_obs).reshape(1, -1)
-            advantages = torch.zeros_like(rewards)
-            lastgaelam = 0
-            for t in reversed(range(NUM_STEPS)):
-                nextnonterminal = 1.0 - (next_done if t == NUM_STEPS - 1 else dones[t + 1])
-                nextvalues = next_value if t == NUM_STEPS - 1 else values[t + 1]
-                delta = rewards[t] + 0.99 * nextvalues * nextnonterminal - values[t]
-                advantages[t] = lastgaelam = delta + 0.99 * 0.95 * nextnonterminal * lastgaelam
-            returns = advantages + values
-        b_obs = obs.reshape((-1, *envs.single_observation_space.shape))
-        b_logprobs = logprobs.reshape(-1)
-        b_actions = actions.reshape((-1, *envs.single_action_space.shape))
-        b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
-        plane.rollout(advantages=b_advantages, log_prob_old=b_logprobs, env_steps=global_step)  # ppg-viz
-        b_inds = np.arange(batch_size)
-        clipfracs = []
-        for _epoch in range(UPDATE_EPOCHS):
-            np.random.shuffle(b_inds)
-            for start in range(0, batch_size, minibatch_size):
-                mb_inds = b_inds[start : start + minibatch_size]
-                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions[mb_inds])
-                logratio = newlogprob - b_logprobs[mb_inds]
-                ratio = logratio.exp()
-                with torch.no_grad():
-                    approx_kl = ((ratio - 1) - logratio).mean()
-                    clipfracs += [((ratio - 1.0).abs() > CLIP_COEF).float().mean().item()]
-                mb_advantages = b_advantages[mb_inds]
-                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
-                plane.step(indices=mb_inds, advantages=mb_advantages, log_prob=newlogprob)  # ppg-viz
-                seen["pairs"].append((mb_inds.copy(), mb_advantages.detach().clone(), logratio.detach().clone()))
-                pg_loss = torch.max(
-                    -mb_advantages * ratio, -mb_advantages * torch.clamp(ratio, 1 - CLIP_COEF, 1 + CLIP_COEF)
-                ).mean()
-                v_loss = 0.5 * ((newvalue.view(-1) - b_returns[mb_inds]) ** 2).mean()
-                loss = pg_loss - 0.0 * entropy.mean() + v_loss * 0.5
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
-                optimizer.step()
-            if TARGET_KL is not None and approx_kl > TARGET_KL:
-                break
-        seen["clipfracs"].append(float(np.mean(clipfracs)))
-        del b_values
-    plane.close()  # ppg-viz: optional, the file is also closed at exit
-    envs.close()
+from .cleanrl_loop import ITERATIONS, NUM_ENVS, NUM_MINIBATCHES, NUM_STEPS, UPDATE_EPOCHS, cleanrl_ppo
 
 
 @pytest.fixture(scope="module")
@@ -166,3 +57,63 @@ def test_first_step_is_on_the_axis_and_the_band_count_is_cleanrls_clipfrac(clean
     # Pendulum's 200-step episodes end during the second roll-out's collection: they are its.
     assert list(returns["epoch"]) == [1] and returns["value"].iloc[0] < 0
     assert '"source": "cleanrl"' in (run_dir / "config.json").read_text()
+
+
+def run_script(run_dir: Path, told: Path, *wait_at: int) -> subprocess.Popen[bytes]:
+    # SIGINT at its default, as a terminal's foreground job has it (a test run started in the
+    # background hands its children an ignored SIGINT).
+    return subprocess.Popen(
+        [sys.executable, str(Path(__file__).with_name("cleanrl_loop.py")), str(run_dir), str(told), *map(str, wait_at)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+
+
+def told_passes(told: Path) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+    """(roll-out, pass, indices, d) of every pass the script told, in order (a cut pass too)."""
+    passes: dict[tuple[int, int], list[dict]] = {}
+    for line in told.read_text().splitlines():
+        call = json.loads(line)
+        if "pass" in call:
+            passes.setdefault((call["rollout"], call["pass"]), []).append(call)
+    return [
+        (rollout, number, np.concatenate([call["indices"] for call in calls]),
+         np.concatenate([np.asarray(call["log_ratio"], np.float32) for call in calls]))
+        for (rollout, number), calls in passes.items()
+    ]  # fmt: skip
+
+
+def assert_recording_holds(run_dir: Path, passes: list[tuple[int, int, np.ndarray, np.ndarray]], rollouts: int) -> None:
+    run = read_run(run_dir / "run.rrd")
+    snapshots = run.points.sort_values("update")
+    assert [(row["epoch"], row["pass"]) for _, row in snapshots.iterrows()] == [(r, p) for r, p, _, _ in passes]
+    for (_, row), (_, _, indices, d) in zip(snapshots.iterrows(), passes, strict=True):
+        np.testing.assert_array_equal(row["log_ratio"], d[np.argsort(indices)])  # the logger keeps sample order
+    progress = (run_dir / "progress.csv").read_text().splitlines()[1:]
+    assert [int(line.split(",")[0]) for line in progress] == list(range(rollouts))
+    assert sorted(set(run.scalar("epoch/stop_iteration")["epoch"])) == list(range(rollouts))
+
+
+def test_a_script_that_never_closes_keeps_every_rollout(tmp_path: Path) -> None:
+    run_dir, told = tmp_path / "run", tmp_path / "told.jsonl"
+    script = run_script(run_dir, told)
+    output, _ = script.communicate(timeout=240)
+    assert script.returncode == 0, output.decode()
+    passes = told_passes(told)
+    assert len(passes) == ITERATIONS * UPDATE_EPOCHS
+    assert_recording_holds(run_dir, passes, ITERATIONS)
+
+
+def test_ctrl_c_mid_pass_keeps_everything_told_before_it(tmp_path: Path) -> None:
+    run_dir, told = tmp_path / "run", tmp_path / "told.jsonl"
+    script = run_script(run_dir, told, 1, 1, 1)  # roll-out 1, its second pass, after 2 of its 4 steps
+    deadline = time.monotonic() + 240
+    while not told.with_suffix(".waiting").exists():
+        assert script.poll() is None and time.monotonic() < deadline, script.stdout.read().decode()  # type: ignore[union-attr]
+        time.sleep(0.2)
+    script.send_signal(signal.SIGINT)
+    output, _ = script.communicate(timeout=120)
+    assert script.returncode != 0 and b"KeyboardInterrupt" in output, output.decode()
+    passes = told_passes(told)
+    assert [(r, p, indices.size) for r, p, indices, _ in passes][-2:] == [(1, 0, 256), (1, 1, 128)]
+    assert_recording_holds(run_dir, passes, 2)  # the cut pass is a snapshot of what it saw

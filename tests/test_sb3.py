@@ -132,7 +132,7 @@ def test_outside_band_count_is_sb3s_clip_fraction_and_the_plane_tells_which_are_
             row = (band["epoch"] == rollout).to_numpy().nonzero()[0][sgd_pass]
             assert clipped[row] == int(zero_gradient.sum())
     progress = (out / "progress.csv").read_text().splitlines()
-    assert progress[0].split(",")[8] == "clip_fraction_outside_band" and len(progress) == 4
+    assert progress[0].split(",")[8] == "outside_band_fraction" and len(progress) == 4
 
 
 def test_exact_kl_entropy_and_config_are_recorded(captured_run) -> None:

@@ -63,20 +63,13 @@ import rerun as rr
 
 from ppg_core.records import EventKind
 
-from ..rerun.live import (
-    LIVE_FLUSH_SECS,
-    HeldStream,
-    LiveView,
-    StreamBehind,
-    drop_live_stream,
-    flush_live_stream,
-)
+from ..rerun.live import HeldStream, LiveView
+from ..rerun.streams import RecordingStreams, Stream
 from .grid_plane import PLANE_FILE, LatestPlane, read_plane_file
 from .grid_recording import (
     EVENTS_PATH,
     METRICS,
     STATUS_PATH,
-    Stream,
     grid_blueprint,
     log_plane_label,
     log_run_plane,
@@ -99,7 +92,6 @@ at 1.7 cores on one, so a page fed at every look takes about a core; every 30 s,
 of one (docs/benchmarks.md, "Grid page")."""
 STATUS_EVERY_SECS = 30.0
 """How often ``grid/status`` is re-sent for its epoch counts alone (a state change re-sends it at once)."""
-APPLICATION_ID = "ppg_viz"
 
 
 @dataclass(frozen=True)
@@ -230,12 +222,9 @@ class GridView:
     live_every_secs: float = LIVE_EVERY_SECS
     """At most one arrival at the live view this often (:data:`LIVE_EVERY_SECS`; 0: every look)."""
     runs: dict[RunKey, RunView] = field(init=False)
-    file_recording: rr.RecordingStream = field(init=False)
-    live_recording: HeldStream | None = field(init=False, default=None)
-    """The live view's stream: held between releases (:class:`ppg_viz.rerun.live.HeldStream`)."""
+    streams: RecordingStreams = field(init=False)
+    """grid.rrd's stream and the live view's, held between releases (:mod:`ppg_viz.rerun.streams`)."""
     _live_sent_at: float = field(init=False, default=-float("inf"))
-    _live_behind: bool = field(init=False, default=False)
-    """Whether the live stream's last flush timed out with its server held back (:class:`StreamBehind`)."""
     _status_sent: str = field(init=False, default="")
     _status_states: tuple[str, ...] = field(init=False, default=())
     _status_sent_at: float = field(init=False, default=-float("inf"))
@@ -249,29 +238,35 @@ class GridView:
             key: RunView(key, key.run_dir(self.grid_dir), ProgressTail(key.run_dir(self.grid_dir) / "progress.csv"))
             for key in self.keys
         }
-        self.recording_id = f"grid-{self.grid_dir.resolve().name}-live"
-        self.file_recording = self._open(rr.FileSink(str(self.grid_dir / GRID_RRD)))
+        self.streams = RecordingStreams(
+            recording_id=f"grid-{self.grid_dir.resolve().name}-live",
+            name=f"grid {self.grid_dir.resolve().name}",
+            blueprint=grid_blueprint(self.keys),
+            start=self._start,
+            live=self.live,
+        )
+        self.streams.open_file(self.grid_dir / GRID_RRD)
         if self.live is not None:
             self.live.say = self._say_live
-            self.live_recording = self._open_live(self.live.grpc_url)
+            self.streams.open_live(rr.GrpcSink(self.live.grpc_url), send_start=False)
 
-    def _open(self, sink: rr.FileSink | rr.GrpcSink, *, fixed_parts: bool = True) -> rr.RecordingStream:
-        """A stream of the grid's recording to ``sink``, with every run's fixed parts unless the
-        server holds them already (sent again, rerun loses the plane's class colours: app/rerun/recorder.py)."""
-        recording = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
-        recording.set_sinks(sink, default_blueprint=grid_blueprint(self.keys))
-        recording.send_recording_name(f"grid {self.grid_dir.resolve().name}")
+    def _start(self, recording: Stream, fixed_parts: bool) -> None:
+        """Every run's fixed parts, unless the server holds them already."""
         if fixed_parts:
             for key in self.keys:
                 log_run_styles(recording, key)
-        return recording
 
-    def _open_live(self, grpc_url: str, *, fixed_parts: bool = True) -> HeldStream:
-        """The live view's stream, its start sent at once, the rest held until :meth:`_flush` releases it."""
-        return HeldStream(self._open(rr.GrpcSink(grpc_url), fixed_parts=fixed_parts))
+    @property
+    def file_recording(self) -> rr.RecordingStream | None:
+        return self.streams.file
+
+    @property
+    def live_recording(self) -> HeldStream | None:
+        """The live view's stream: held between releases (:class:`ppg_viz.rerun.live.HeldStream`)."""
+        return self.streams.held
 
     def _streams(self) -> list[Stream]:
-        return [stream for stream in (self.file_recording, self.live_recording) if stream is not None]
+        return self.streams.all()
 
     # ---- what the driver tells ----------------------------------------------------------
 
@@ -321,19 +316,16 @@ class GridView:
             if self._plane_changed(run):
                 self._send_plane(run)
         self._flush()
-        self.file_recording.disconnect()
-        if self.live_recording is not None:
-            # What the last flush sent is the server's; rerun's disconnect may still wait for it
-            # to take it all, so the grid's end waits a flush's time at most (none when held back).
-            wait_secs = 0.0 if self._live_behind else LIVE_FLUSH_SECS
-            if not drop_live_stream(self.live_recording, wait_secs=wait_secs):
-                print(
-                    "ppg-viz: the live view's server was taking no data at the grid's end, so its page may "
-                    f"miss the last looks; {GRID_RRD} has them all",
-                    file=sys.stderr,
-                    flush=True,
-                )
-        self.live_recording = None
+        self.streams.close_file()
+        # What the last flush sent is the server's; rerun's disconnect may still wait for it
+        # to take it all, so the grid's end waits a flush's time at most (none when held back).
+        if not self.streams.drop_live(wait=True):
+            print(
+                "ppg-viz: the live view's server was taking no data at the grid's end, so its page may "
+                f"miss the last looks; {GRID_RRD} has them all",
+                file=sys.stderr,
+                flush=True,
+            )
 
     # ---- sending ------------------------------------------------------------------------
 
@@ -409,18 +401,11 @@ class GridView:
         """Flush the file, then (``live``) release and flush the live stream; a live stream that
         broke is recovered as a training run's is (:meth:`ppg_viz.rerun.live.LiveView.recover`),
         or given up."""
-        self.file_recording.flush()
-        if not live or self.live_recording is None or self.live is None:
+        self.streams.flush_file()
+        if not live or self.streams.held is None or self.live is None:
             return
         self._live_sent_at = time.monotonic()
-        broke = flush_live_stream(self.live_recording, self.live)
-        self._live_behind = isinstance(broke, StreamBehind)
-        if broke is None:
-            self.live.confirm()
-            return
-        if isinstance(broke, StreamBehind):  # a page catching up holds the server back: kept
-            return
-        self.live_recording = None if broke.url is None else self._open_live(broke.url, fixed_parts=False)
+        self.streams.flush_live()
 
     def _say_live(self, kind: EventKind, message: str) -> None:
         """A loss or recovery of the live view (LiveView prints its line itself): into the grid's events."""

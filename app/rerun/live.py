@@ -3,7 +3,7 @@
 ``run.rrd`` is written by the trainer's own recording stream; the live view is a second
 stream, to a ``rerun --serve-web`` child process (:mod:`ppg_viz.rerun.viewer`). That stream
 breaks when the server dies, and also when the trainer stalls for about 30 s (a laptop
-suspended mid-run, a SIGSTOP; 22 s did not): the server then drops the quiet connection, and
+suspended mid-run, a SIGSTOP): the server then drops the quiet connection, and
 rerun's gRPC client, once severed, never re-connects by itself. So the recorder
 (:mod:`ppg_viz.rerun.recorder`) checks the stream at every epoch's flush and, when it broke, asks
 :meth:`LiveView.recover` where to stream now: to the same server if it still runs, else to a
@@ -46,8 +46,8 @@ LIVE_BEHIND_LIMIT_SECS = 120.0
 rerun's server sends every new viewer the run so far, then what arrives, and takes no more
 data while its slowest viewer is a full queue behind: a page opened late on a long run, drawn
 in software, loads for tens of seconds. Restarted then, every open page would reload the
-whole run and hold the new server back the same way (seen: restart after restart, and a page
-that never finished loading)."""
+whole run and hold the new server back the same way, restart after restart
+(tests/test_faults.py::test_a_rerun_server_held_back_by_a_viewer_is_waited_for_and_a_stopped_one_is_not)."""
 
 MAX_RECOVERIES_IN_A_ROW = 3
 """Recoveries with no successful send between them before the live view is given up (a
@@ -57,10 +57,10 @@ Say = Callable[[EventKind, str], None]
 """Where a recovery is reported: the run's events (``Trainer.note``)."""
 
 
-QUIET_RERUN_LOGS = "warn,re_grpc_client=off,re_sdk::recording_stream=off"
-"""rerun's Rust log filter for a training run: rerun logs a broken live stream as ERROR lines on
-stderr, when it breaks and again when the broken stream is dropped, and ppg-viz says it
-once itself."""
+QUIET_RERUN_LOGS = "warn,re_grpc_client=off,re_sdk::recording_stream=off,re_log_encoding=off"
+"""rerun's Rust log filter for a training run: rerun logs a broken live stream, and a file it
+cannot write, as ERROR lines on stderr, when it breaks and again when the stream is dropped,
+and ppg-viz says each once itself (:mod:`ppg_viz.rerun.streams`)."""
 
 
 def quiet_rerun_logs() -> None:
@@ -128,8 +128,9 @@ class LiveView:
             if "timed out" in reason:  # it runs but took no data: hung, or held back too long
                 taken = LIVE_FLUSH_SECS if self._behind_since is None else time.monotonic() - self._behind_since
                 return self._restart(f"the rerun server (pid {pid}) took no data for {taken:.0f} s")
-            # It runs and dropped the stream: the trainer stalled (a quiet stream is dropped
-            # after 22-30 s), or the connection broke. Said once the new stream delivers.
+            # It runs and dropped the stream: the trainer stalled (the server drops a quiet
+            # stream after about 30 s), or the connection broke. Said once the new stream
+            # delivers (tests/test_faults.py::test_a_trainer_stalled_45_s_re_connects_its_live_stream_by_itself_and_says_so_once).
             self._coming_back = (
                 f"live view re-connected: the stream to the rerun server (pid {pid}, still running) broke "
                 f"({reason}); the view misses what was sent just before, {self.rrd_path.name} keeps it"
@@ -353,8 +354,9 @@ def flush_live_stream(stream: LiveStream, live: Recovers | None) -> StreamBroke 
         if "timed out" in reason and live is not None and live.held_back():
             return StreamBehind()
     else:
-        # rerun's client may not have noticed a dead server yet (seen: two flushes after a
-        # SIGKILL returned quietly); the next epoch's data would go nowhere.
+        # rerun's client may not have noticed a dead server yet (a flush after a SIGKILL can
+        # return quietly); the next epoch's data would go nowhere. Pinned by
+        # tests/test_faults.py::test_a_killed_rerun_server_is_restarted_on_its_ports_with_the_whole_run_and_training_goes_on.
         if live is None or not live.server_ended():
             return None
         reason = "the server's process ended"
@@ -366,7 +368,8 @@ def drop_live_stream(stream: LiveStream, *, wait_secs: float = 0.0) -> bool:
     """Drop a live stream on a thread of its own, waiting at most ``wait_secs`` for it; True
     when it ended within them. Why: rerun's ``disconnect`` sends what is queued and waits for
     the server to answer for it, for as long as the server takes no data (hung, or held back by
-    a page catching up; seen: minutes, after a flush that had returned)."""
+    a page catching up), even after a flush that went through
+    (tests/test_faults.py::test_a_grid_whose_rerun_server_is_held_back_ends_within_a_flush_s_time)."""
     closing = threading.Thread(target=stream.disconnect, name="live-stream-close", daemon=True)
     closing.start()
     closing.join(wait_secs)

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from ppg_core.records import BaseObserver, EpochRecord, RunInfo
-from ppg_core.sim import Shape
+from ppg_core.sim import Shape, SimulatorProbe, robot_bounds
 
 FrameSink = Callable[[int, int, bytes, int, int], None]
 """``(epoch, frame, png, update, env_steps)``."""
@@ -60,6 +60,113 @@ def encode_png(frame: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(frame[..., :3])).save(buffer, format="PNG", optimize=False, compress_level=6)
     return buffer.getvalue()
+
+
+FRAME_FILL = 0.75
+"""The share of the frame's width or height (whichever binds) the robot spans at its first pose."""
+ELEVATION_DEGREES = -15.0
+"""How far the camera looks down: a walker seen nearly from the side, an Ant's legs apart."""
+BULLET_FOV_DEGREES = 60.0
+"""pybullet-envs' render camera's vertical field of view (``env_bases.render``)."""
+
+
+class RobotCamera:
+    """Renders an env's robot from a camera that follows its torso, at a distance fitted to its body.
+
+    The simulators' own cameras frame every robot alike: pybullet-envs looks at the torso from
+    3 m, which leaves a Hopper's or a Walker2D's 1.5 m a thin figure in the top half of the frame
+    (its torso is at the top of its body), and gymnasium's MuJoCo camera tracks nothing. Here
+    the camera looks at the body's centre as it was when the camera was made (the robot's
+    bounds, from its probe), follows the torso along the floor from there, and stands at the
+    distance at which the body then fills :data:`FRAME_FILL` of the frame. An env without a
+    probe keeps its own camera.
+    """
+
+    def __init__(self, env: Any, probe: SimulatorProbe | None) -> None:
+        self.env = env
+        self.unwrapped: Any = env.unwrapped
+        self.probe = probe
+        self.distance = 0.0
+        """From the camera to the point it looks at (m)."""
+        self.offset = np.zeros(3)
+        """Body centre minus torso (m), at the pose the camera was made at."""
+        self.height = 0.0
+        """The height (m) the camera looks at: the body's centre's, at that pose."""
+        if probe is None:
+            return
+        low, high = robot_bounds(probe.shapes(), probe.body_poses())
+        self.offset = (low + high) / 2 - self._torso()
+        self.height = float((low[2] + high[2]) / 2)
+        width, height = self._frame_size()
+        vertical = np.radians(self._fov_degrees()) / 2
+        horizontal = np.arctan(np.tan(vertical) * width / height)
+        extent = high - low
+        # Across the frame the robot's longer side (it may turn), up its height; its nearest part is
+        # closer to the camera than its centre by half its shorter side.
+        across, depth, up = max(extent[0], extent[1]) / 2, min(extent[0], extent[1]) / 2, extent[2] / 2
+        self.distance = float(max(across / np.tan(horizontal), up / np.tan(vertical)) / FRAME_FILL + depth)
+        if self._mujoco and self.unwrapped.mujoco_renderer.viewer is None:
+            self.env.render()  # gymnasium's renderer makes its camera at the first frame
+
+    @property
+    def _mujoco(self) -> bool:
+        return hasattr(self.unwrapped, "mujoco_renderer")
+
+    def _fov_degrees(self) -> float:
+        return float(self.unwrapped.model.vis.global_.fovy) if self._mujoco else BULLET_FOV_DEGREES
+
+    def _frame_size(self) -> tuple[int, int]:
+        if self._mujoco:
+            return int(self.unwrapped.width), int(self.unwrapped.height)
+        return int(self.unwrapped._render_width), int(self.unwrapped._render_height)
+
+    def _torso(self) -> np.ndarray:
+        """Where the torso is now (m): the Bullet robots' render target (``body_real_xyz``, recorded
+        with the state), MuJoCo's first body; a robot with neither stays where it started."""
+        if self._mujoco:
+            return np.array(self.unwrapped.data.xpos[1], dtype=np.float64)
+        robot = self.unwrapped.robot
+        if hasattr(robot, "body_real_xyz"):
+            return np.array(robot.body_real_xyz, dtype=np.float64)
+        return np.zeros(3)  # the pendulums: their cart runs on a fixed rail
+
+    def render(self) -> np.ndarray:
+        """``[height, width, 3]`` uint8: the robot now."""
+        if self.probe is None:
+            return np.asarray(self.env.render())[..., :3]
+        # Along the floor with the torso; at the height of the body's centre when standing, so that
+        # the floor holds still while a walker hops, and one that fell lies in the frame's lower half.
+        target = self._torso() + self.offset
+        target[2] = self.height
+        if self._mujoco:
+            import mujoco
+
+            # A free camera looking at the target from the side; gymnasium's own looks where
+            # its config says (Ant, HalfCheetah: the spot they started on).
+            camera = self.unwrapped.mujoco_renderer.viewer.cam
+            camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+            camera.lookat[:] = target
+            camera.distance, camera.elevation, camera.azimuth = self.distance, ELEVATION_DEGREES, 90.0
+            return np.asarray(self.env.render())[..., :3]
+        return self._bullet_frame(target)
+
+    def _bullet_frame(self, target: np.ndarray) -> np.ndarray:
+        """pybullet-envs' own ``render()``, from this camera (its TinyRenderer, headless)."""
+        client = self.unwrapped._p
+        width, height = self._frame_size()
+        view = client.computeViewMatrixFromYawPitchRoll(
+            cameraTargetPosition=target.tolist(),
+            distance=self.distance,
+            yaw=0.0,
+            pitch=ELEVATION_DEGREES,
+            roll=0.0,
+            upAxisIndex=2,
+        )
+        projection = client.computeProjectionMatrixFOV(
+            fov=BULLET_FOV_DEGREES, aspect=width / height, nearVal=0.1, farVal=100.0
+        )
+        pixels = client.getCameraImage(width=width, height=height, viewMatrix=view, projectionMatrix=projection)[2]
+        return np.reshape(np.asarray(pixels, dtype=np.uint8), (height, width, -1))[..., :3]
 
 
 def _make_render_env(env_id: str, width: int, height: int, max_episode_steps: int):
@@ -98,6 +205,7 @@ def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, policy
     with quiet_native_output():
         env.reset(seed=0)  # pybullet builds the scene on the first reset
     probe = probe_for(env)
+    camera = RobotCamera(env, probe)
     shapes = probe.shapes() if probe is not None else []
     seconds_per_frame = float(getattr(env.unwrapped, "dt", 1 / 60))
     policy = build_policy(PolicySpec.of_state({"policy_spec": policy_spec}), obs_dim, act_dim)
@@ -123,7 +231,7 @@ def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, policy
             poses = []
             for frame, state in enumerate(states):
                 probe.restore(state)
-                send(frame, env.render())
+                send(frame, camera.render())
         else:  # no recorded states: act with the policy's mean in this process's env
             policy.load_state_dict(
                 {name: torch.from_numpy(np.array(value)) for name, value in request.policy_state.items()}
@@ -133,7 +241,7 @@ def _render_worker(requests: mp.Queue, frames_out: mp.Queue, env_id: str, policy
             for frame in range(frames):
                 if probe is not None:
                     poses.append(probe.body_poses())
-                send(frame, env.render())
+                send(frame, camera.render())
                 observation, _, terminated, truncated, _ = env.step(policy.act(observation[None])[0])
                 if terminated or truncated:
                     break

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -20,7 +19,20 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import child_pids, port_flags, save_what_the_server_holds
+from .conftest import (
+    PAGE_TIMEOUT_MS,
+    VIEWER_URL,
+    assert_shows_the_plane,
+    child_pids,
+    chromium_page,
+    class_pixels,
+    needs_chromium,
+    port_flags,
+    save_what_the_server_holds,
+    screenshot_of_viewer,
+)
+
+URL = VIEWER_URL
 
 FAST = [
     "--env",
@@ -310,15 +322,12 @@ def test_killing_the_robot_render_process_says_so_once_and_training_and_run_rrd_
     assert_complete(run_dir, epochs)
 
 
-@pytest.mark.skipif(
-    shutil.which("chromium") is None, reason="Debian's chromium is not installed (make test installs it)"
-)
-@pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/test_browser.py)
+@needs_chromium
+@pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/conftest.py)
 def test_the_live_view_draws_the_plane_and_closing_every_tab_leaves_training_running(tmp_path: Path) -> None:
     """One training run, one Chromium (each costs a minute or more on 2 cores): the live view
     draws the current plane while training goes on; the control room opens beside it; then every
     tab closes and training goes on, saying nothing of a lost view."""
-    from tests.test_browser import URL, assert_shows_the_plane, screenshot_of_viewer
 
     run_dir = tmp_path / "run"
     with_room = [arg for arg in FAST if arg != "--no-control-room"]
@@ -369,7 +378,6 @@ def class_colours(page, screenshot: Path, timeout_secs: float = 90) -> dict[int,
     from PIL import Image
 
     from ppg_core.plane import PointClass
-    from tests.test_browser import class_pixels
 
     deadline = time.monotonic() + timeout_secs
     while True:
@@ -382,18 +390,12 @@ def class_colours(page, screenshot: Path, timeout_secs: float = 90) -> dict[int,
 
 
 @pytest.mark.slow  # 3 minutes: a 45 s stall and two software-rendered pages
-@pytest.mark.skipif(
-    shutil.which("chromium") is None, reason="Debian's chromium is not installed (make test installs it)"
-)
-@pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/test_browser.py)
+@needs_chromium
+@pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/conftest.py)
 def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_path: Path) -> None:
     """Stopped 45 s, the trainer's stream is dropped by the server and re-connects; the page left
     open, and a page opened after, draw the four classes in their own colours as before (with
     the fixed parts sent again, rerun drew them in its default palette)."""
-    from playwright.sync_api import sync_playwright
-
-    from tests.test_browser import CHROMIUM_FLAGS, PAGE_TIMEOUT_MS, URL
-
     fast = list(FAST)
     fast[fast.index("--num-workers") + 1] = "1"
     fast[fast.index("--steps-per-epoch") + 1] = "2000"
@@ -403,13 +405,8 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
     try:
         wait_until(lambda: URL.search(stdout.read_text()) is not None, "the live view's address", process, 90)
         url = URL.search(stdout.read_text()).group(1)  # type: ignore[union-attr]
-        with sync_playwright() as playwright:
-            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
-            # Two software-drawn pages, one loading the whole run: a screenshot took over 30 s once.
-            page = browser.new_page(viewport={"width": 1600, "height": 900})
-            page.set_default_timeout(PAGE_TIMEOUT_MS)
-            page.goto(url)
-            page.wait_for_selector("canvas", timeout=180_000)
+        # Two software-drawn pages, one loading the whole run: a screenshot took over 30 s once.
+        with chromium_page(url) as page:
             before = class_colours(page, tmp_path / "before.png")
             os.kill(process.pid, signal.SIGSTOP)  # the trainer only: the rerun server goes on and drops it
             time.sleep(45)
@@ -418,13 +415,13 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
             after = class_colours(page, tmp_path / "after.png")
             # Closed first: two software-drawn pages beside training, one loading the whole run,
             # left the late one's canvas drawing for the whole 180 s wait (2 failures in 3).
+            browser = page.context.browser  # a page's context closes with it
             page.close()
             late = browser.new_page(viewport={"width": 1600, "height": 900})
             late.set_default_timeout(PAGE_TIMEOUT_MS)
             late.goto(url)
             late.wait_for_selector("canvas", timeout=180_000)
             opened_after = class_colours(late, tmp_path / "opened_after.png")
-            browser.close()
     finally:
         os.kill(process.pid, signal.SIGCONT)
         os.killpg(process.pid, signal.SIGKILL)  # its rerun servers end with it (their guard sees its pipe close)
@@ -432,18 +429,12 @@ def test_after_a_stall_the_live_plane_keeps_its_class_colours_in_chromium(tmp_pa
         assert all(count >= 20 for count in seen.values()), f"{name}: pixels per class colour {seen}"
 
 
-@pytest.mark.skipif(
-    shutil.which("chromium") is None, reason="Debian's chromium is not installed (make test installs it)"
-)
-@pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/test_browser.py)
+@needs_chromium
+@pytest.mark.xdist_group("browser")  # one Chromium at a time (tests/conftest.py)
 def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(tmp_path: Path) -> None:
     """The rerun server is killed mid-run; ppg-viz restarts it on its ports with the run so far.
     rerun's page does not re-connect by itself: ppg-viz's page script sees the new server and
     reloads, and the page draws the four classes in their own colours, as when first opened."""
-    from playwright.sync_api import sync_playwright
-
-    from tests.test_browser import CHROMIUM_FLAGS, URL
-
     fast = list(FAST)
     fast[fast.index("--num-workers") + 1] = "1"
     fast[fast.index("--steps-per-epoch") + 1] = "2000"
@@ -453,11 +444,7 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
     try:
         wait_until(lambda: URL.search(stdout.read_text()) is not None, "the live view's address", process, 90)
         url = URL.search(stdout.read_text()).group(1)  # type: ignore[union-attr]
-        with sync_playwright() as playwright:
-            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
-            page = browser.new_page(viewport={"width": 1600, "height": 900})
-            page.goto(url)
-            page.wait_for_selector("canvas", timeout=180_000)
+        with chromium_page(url) as page:
             before = class_colours(page, tmp_path / "before.png")
             page.evaluate("window.__opened_before_the_restart = true")  # a reload clears it
             (server,) = [pid for pid in child_pids(process.pid) if "--serve-web" in command_line(pid)]
@@ -468,7 +455,6 @@ def test_a_page_left_open_reloads_by_itself_when_its_rerun_server_is_restarted(t
             page.wait_for_selector("canvas", timeout=180_000)
             after = class_colours(page, tmp_path / "after_the_restart.png")
             note = page.locator("#ppg-viz-note").count()
-            browser.close()
     finally:
         os.killpg(process.pid, signal.SIGKILL)  # its rerun servers end with it (their guard sees its pipe close)
     for name, seen in (("before", before), ("after the restart", after)):
@@ -585,15 +571,15 @@ def test_a_grid_whose_rerun_server_is_held_back_ends_within_a_flush_s_time(
     waits for as long as the server takes no data, even after a flush that went through: with a
     page holding the server back, the grid's end waits a flush's time at most, and grid.rrd has
     every look."""
-    from ppg_viz.experiments import grid_live
     from ppg_viz.experiments.grid_live import GridView
     from ppg_viz.rerun import live as live_module
+    from ppg_viz.rerun import streams
     from ppg_viz.rerun.live import LiveView
     from ppg_viz.rerun.viewer import RerunWebViewer
 
-    from .test_grid_live import ENV, grid_rrd_contents, one_running_run, progress_row
+    from .grid_folders import ENV, grid_rrd_contents, one_running_run, progress_row
 
-    for module in (live_module, grid_live):
+    for module in (live_module, streams):
         monkeypatch.setattr(module, "LIVE_FLUSH_SECS", 2.0)
     grid_dir, spec, key, progress, manifest = one_running_run(tmp_path)
     grpc, web = (int(port) for port in port_flags("--port", "--web-port")[1::2])

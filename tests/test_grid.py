@@ -20,12 +20,8 @@ import pytest
 
 from ppg_viz.experiments.commands import GridCommand, RunFlags, grid
 
-from .conftest import free_port, free_ports
-
-PPG_VIZ = str(Path(sys.executable).parent / "ppg-viz")
-
-ENV = "HopperBulletEnv-v0"
-TINY = ["--steps-per-epoch", "200", "--num-envs", "1"]
+from .conftest import PPG_VIZ, free_port, free_ports
+from .grid_folders import ENV, TINY, grid_rrd_contents
 
 
 def grid_args(
@@ -196,8 +192,6 @@ def test_a_run_whose_process_dies_is_retried_once_from_its_checkpoint(tmp_path: 
     assert task_pid(run_dir) != pid and epochs_of(run_dir) == 12
     assert re.findall(r"resumed at epoch (\d+)", (run_dir / "events.jsonl").read_text())
     # The grid's view: each epoch once and in order across the retry, which it names.
-    from .test_grid_live import grid_rrd_contents
-
     contents = grid_rrd_contents(out / "grid.rrd")
     for metric in ("return", "entropy", "kl"):
         assert [row["epoch"] for row in contents[f"runs/{ENV}/vpg/s1/{metric}"] if "value" in row] == list(range(12))

@@ -1,12 +1,10 @@
 """The grid's live view and GRID_DIR/grid.rrd: the progress tail, the plane file, and a tiny grid on
-local Ray watched in Chromium (the browser helpers of tests/test_browser.py)."""
+local Ray watched in Chromium (tests/conftest.py opens the page)."""
 
 from __future__ import annotations
 
-import io
 import os
 import re
-import shutil
 import signal
 import subprocess
 import time
@@ -14,18 +12,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
 
 from ppg_viz.experiments.grid_live import ProgressTail
 
-from .conftest import free_ports, save_what_the_server_holds
-
-ENV = "HopperBulletEnv-v0"
-HEADER = "Epoch,AverageEpRet,TotalEnvInteracts,Entropy,KL\n"
-
-
-def progress_row(epoch: int) -> str:
-    return f"{epoch},{10.0 * epoch},{200 * (epoch + 1)},{1.0 - 0.1 * epoch},{0.01 * epoch}\n"
+from .conftest import (
+    PPG_VIZ,
+    assert_curve_spans,
+    chromium_page,
+    class_coloured_pixels,
+    colour_mask,
+    free_ports,
+    grid_curve_panel,
+    needs_chromium,
+    save_what_the_server_holds,
+    screenshot,
+    wait_until_drawn,
+)
+from .grid_folders import ENV, HEADER, grid_rrd_contents, one_running_run, progress_row
 
 
 def epochs(rows: list) -> list[int]:
@@ -60,35 +63,6 @@ def test_progress_tail_gives_whole_rows_once_and_in_order(tmp_path: Path) -> Non
         handle.write(progress_row(1) + progress_row(2) + progress_row(3) + progress_row(4) + progress_row(5))
     assert epochs(tail.new_rows()) == [5]
     assert tail.last_epoch == 5 and tail.last_env_steps == 1200
-
-
-def grid_rrd_contents(path: Path) -> dict[str, list[dict]]:
-    """Every entity's rows in a grid.rrd: timelines, and the scalar, point count, class ids or text of each row."""
-    from rerun.chunk import RrdReader
-
-    rows: dict[str, list[dict]] = {}
-    for chunk in RrdReader(str(path)).stream():
-        batch = chunk.to_record_batch()
-        names = set(batch.schema.names)
-        columns = {name: batch.column(name).to_pylist() for name in names if name in ("epoch", "env_steps")}
-        for row in range(batch.num_rows):
-            entry: dict = {name: values[row] for name, values in columns.items()}
-            if "Scalars:scalars" in names:
-                value = batch.column("Scalars:scalars").to_pylist()[row]
-                if not value:
-                    continue
-                entry["value"] = value[0]
-            if "Points2D:positions" in names:
-                entry["points"] = len(batch.column("Points2D:positions").to_pylist()[row] or [])
-                if "Points2D:labels" in names:
-                    entry["label"] = (batch.column("Points2D:labels").to_pylist()[row] or [""])[0]
-                if "Points2D:class_ids" in names:
-                    entry["class_ids"] = set(batch.column("Points2D:class_ids").to_pylist()[row] or [])
-            for text in ("TextLog:text", "TextDocument:text"):
-                if text in names:
-                    entry["text"] = (batch.column(text).to_pylist()[row] or [""])[0]
-            rows.setdefault(chunk.entity_path.lstrip("/"), []).append(entry)
-    return rows
 
 
 def test_a_run_folder_becomes_curves_and_a_plane_in_grid_rrd(tmp_path: Path) -> None:
@@ -137,40 +111,41 @@ def test_a_run_folder_becomes_curves_and_a_plane_in_grid_rrd(tmp_path: Path) -> 
 # ---- a tiny grid on local Ray, watched in Chromium --------------------------------------------------
 
 URL = re.compile(r"live view: (http://127\.0\.0\.1:\d+/\?url=\S+)")
+STEPS_PER_EPOCH, EPOCHS = 1100, 3
+"""Rows at 1,100, 2,200 and 3,300 env steps: a span past the 2,000 timeline units beyond which
+rerun's own time axis shows only about 1,000 around the cursor."""
 
 
 def colour_pixels(image: np.ndarray, colour: tuple[int, ...], tolerance: int = 12) -> int:
-    return int((np.abs(image.astype(np.int16) - np.array(colour[:3], np.int16)).max(axis=-1) <= tolerance).sum())
+    return int(colour_mask(image, colour, tolerance).sum())
 
 
-@pytest.mark.skipif(shutil.which("chromium") is None and not os.environ.get("CI"), reason="Debian's chromium is not installed")
+@needs_chromium
 @pytest.mark.xdist_group("browser")
 def test_a_tiny_grid_is_watched_live_in_chromium_and_grid_rrd_is_the_same(tmp_path: Path) -> None:
     """ppg x seeds 1, 2 and vpg x seed 1 train; vpg seed 2's folder is taken by a file, so it fails twice.
-    The page draws every algo's curves and a plane in the class colours; grid.rrd holds every run's
-    epochs, a plane per run that trained, and says which run was retried and failed."""
-    from playwright.sync_api import sync_playwright
-
+    The page draws every algo's curves, ppg's return from its first epoch to its latest, and a
+    plane in the class colours; grid.rrd holds every run's epochs, a plane per run that trained,
+    and says which run was retried and failed."""
     from ppg_core.plane import PointClass
     from ppg_viz.experiments.commands import GridCommand, RunFlags, grid_spec
+    from ppg_viz.experiments.grid_plane import PLANE_POINTS
     from ppg_viz.experiments.grid_recording import ALGO_COLOURS
     from ppg_viz.experiments.manifest import Manifest
     from ppg_viz.palette import CLASS_COLOURS
 
-    from .test_browser import ARTIFACTS, CHROMIUM_FLAGS, PAGE_TIMEOUT_MS, class_coloured_pixels
-    from .test_grid import PPG_VIZ, TINY
-
     out = tmp_path / "grid"
     out.mkdir()
-    flags = RunFlags(steps_per_epoch=200, num_envs=1, epochs=2)
+    flags = RunFlags(steps_per_epoch=STEPS_PER_EPOCH, num_envs=1, epochs=EPOCHS)
     Manifest.new(grid_spec(GridCommand(out=out, envs=(ENV,), algos=("ppg", "vpg"), seeds=("1-2",), train=flags))).save(out)
     blocked = out / "runs" / ENV / "vpg" / "s2"
     blocked.parent.mkdir(parents=True)
     blocked.write_text("not a folder")
     grpc_port, web_port = free_ports(2)
     process = subprocess.Popen(
-        [PPG_VIZ, "grid", "--out", str(out), "--envs", ENV, "--algos", "ppg", "vpg", "--seeds", "1-2", *TINY,
-         "--epochs", "2", "--no-open", "--port", str(grpc_port), "--web-port", str(web_port), "--serve-secs", "240"],
+        [PPG_VIZ, "grid", "--out", str(out), "--envs", ENV, "--algos", "ppg", "vpg", "--seeds", "1-2",
+         "--steps-per-epoch", str(STEPS_PER_EPOCH), "--num-envs", "1", "--epochs", str(EPOCHS), "--no-open",
+         "--port", str(grpc_port), "--web-port", str(web_port), "--serve-secs", "240"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )  # fmt: skip
     printed: list[str] = []
@@ -185,25 +160,33 @@ def test_a_tiny_grid_is_watched_live_in_chromium_and_grid_rrd_is_the_same(tmp_pa
             match = URL.search(line)
             url = match.group(1) if match else None
         assert url is not None, "no live view address printed:\n" + "".join(printed)
-        ARTIFACTS.mkdir(exist_ok=True)
-        with sync_playwright() as playwright:
-            browser = playwright.chromium.launch(executable_path=shutil.which("chromium"), args=CHROMIUM_FLAGS)
-            page = browser.new_page(viewport={"width": 1600, "height": 900})
-            page.set_default_timeout(PAGE_TIMEOUT_MS)
-            page.goto(url)
-            page.wait_for_selector("canvas", timeout=180_000)
-            deadline = time.monotonic() + 150  # the grid trains meanwhile: the curves and planes come as epochs end
-            while True:
-                time.sleep(2.0)
-                image = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB"))
-                curves, planes = image[:, : int(0.58 * image.shape[1])], image[:, int(0.62 * image.shape[1]) :]
-                algos = {algo: colour_pixels(curves, ALGO_COLOURS[algo]) for algo in ("ppg", "vpg")}
-                drawn = min(algos.values()) >= 30 and class_coloured_pixels(planes) >= 100
-                if drawn or time.monotonic() > deadline:
-                    break
-            page.screenshot(path=str(ARTIFACTS / "grid_live.png"))
-            browser.close()
+        done_at: list[float] = []
+
+        def drawn(image: np.ndarray) -> bool:
+            """Every algo's curves and a plane drawn, a few seconds after ppg's last epochs are in:
+            only then does the env_steps timeline span past 2,000."""
+            rows = [run / "progress.csv" for run in (out / "runs" / ENV / "ppg").glob("s*")]
+            if not done_at and all(path.exists() and len(path.read_text().splitlines()) > EPOCHS for path in rows):
+                done_at.append(time.monotonic())
+            curves, planes = image[:, : int(0.58 * image.shape[1])], image[:, int(0.62 * image.shape[1]) :]
+            algos = {algo: colour_pixels(curves, ALGO_COLOURS[algo]) for algo in ("ppg", "vpg")}
+            return (
+                bool(done_at)
+                and time.monotonic() - done_at[0] > 8
+                and min(algos.values()) >= 30
+                and class_coloured_pixels(planes) >= 100
+            )
+
+        with chromium_page(url) as page:
+            # The grid trains meanwhile: the curves and planes come as epochs end.
+            image = wait_until_drawn(page, drawn, timeout_secs=180)
+            screenshot(page, "grid_live")
+        curves, planes = image[:, : int(0.58 * image.shape[1])], image[:, int(0.62 * image.shape[1]) :]
+        algos = {algo: colour_pixels(curves, ALGO_COLOURS[algo]) for algo in ("ppg", "vpg")}
         assert min(algos.values()) >= 30, f"pixels of each algo's curve colour: {algos}"
+        # The timeline starts at env step 0, where the failed run's events are: the first rows (at
+        # 1,100) a third of the way in; rerun's own axis would end at the panel's middle.
+        assert_curve_spans(image, grid_curve_panel(image, 0), ALGO_COLOURS["ppg"], "ppg's return", starts_by=0.4)
         assert class_coloured_pixels(planes) >= 100, "the selected run's plane is not drawn in the class colours"
         quadrants = [colour_pixels(planes, CLASS_COLOURS[c]) for c in (PointClass.Q1, PointClass.Q3)]
         assert min(quadrants) > 0, f"Q1 and Q3 pixels in the plane: {quadrants}"
@@ -218,12 +201,14 @@ def test_a_tiny_grid_is_watched_live_in_chromium_and_grid_rrd_is_the_same(tmp_pa
     assert process.returncode == 1, text  # one run failed
     assert "3 done, 1 failed" in text and f"ppg-viz replay {out / 'grid.rrd'}" in text
     contents = grid_rrd_contents(out / "grid.rrd")
+    every_epoch = [(epoch, STEPS_PER_EPOCH * (epoch + 1)) for epoch in range(EPOCHS)]
     for name in (f"{ENV}/ppg/s1", f"{ENV}/ppg/s2", f"{ENV}/vpg/s1"):
         for metric in ("return", "entropy", "kl"):
             rows = [(row["epoch"], row["env_steps"]) for row in contents[f"runs/{name}/{metric}"] if "value" in row]
-            assert rows == [(0, 200), (1, 400)], (name, metric, rows)
+            assert rows == every_epoch, (name, metric, rows)
         planes_logged = [row for row in contents[f"runs/{name}/plane/points"] if "points" in row]
-        assert planes_logged and planes_logged[-1]["epoch"] == 1 and planes_logged[-1]["points"] == 200
+        assert planes_logged and planes_logged[-1]["epoch"] == EPOCHS - 1
+        assert planes_logged[-1]["points"] == min(STEPS_PER_EPOCH, PLANE_POINTS)  # an even subsample
     failed = f"{ENV}/vpg/s2"
     assert not any("value" in row for row in contents.get(f"runs/{failed}/return", []))
     events = [row["text"] for row in contents["grid/events"]]
@@ -231,23 +216,7 @@ def test_a_tiny_grid_is_watched_live_in_chromium_and_grid_rrd_is_the_same(tmp_pa
     assert any(re.match(rf"failed  {failed} after 2 attempts: NotADirectoryError", e) for e in events), events
     status = contents["grid/status"][-1]["text"]
     assert re.search(rf"\| {failed} \| failed \| 2 \| 0 \| failed: NotADirectoryError", status), status
-    assert f"| {ENV}/ppg/s1 | done | 1 | 2 |" in status
-
-
-def one_running_run(tmp_path: Path):  # type: ignore[no-untyped-def]
-    """A one-run grid folder whose run has written epoch 0: (grid_dir, spec, key, progress.csv, manifest)."""
-    from ppg_core.config import TrainConfig
-    from ppg_viz.experiments.manifest import GridSpec, Manifest, shared_train_fields
-
-    grid_dir = tmp_path / "grid"
-    spec = GridSpec((ENV,), ("ppo",), (1,), shared_train_fields(TrainConfig()))
-    (key,) = spec.run_keys()
-    key.run_dir(grid_dir).mkdir(parents=True)
-    progress = key.run_dir(grid_dir) / "progress.csv"
-    progress.write_text(HEADER + progress_row(0))
-    manifest = Manifest.new(spec)
-    manifest.runs[key.name].state = "running"
-    return grid_dir, spec, key, progress, manifest
+    assert f"| {ENV}/ppg/s1 | done | 1 | {EPOCHS} |" in status
 
 
 def test_the_grid_view_outlives_its_rerun_server(tmp_path: Path) -> None:

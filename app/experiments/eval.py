@@ -8,7 +8,9 @@ Each model is evaluated twice, with the stochastic policy (actions sampled from
   differential entropy per action dimension (docs/algorithms.md; state-independent, so the
   entropy of the model itself), the evaluation seed and the checkpoint's epoch;
 - ``eval.rrd`` with ``--record N``: the first N episodes of each mode as robot frames, PNGs
-  from the env's headless ``rgb_array`` renderer, under ``eval/<mode>/episode_<k>/camera``.
+  from the env's headless ``rgb_array`` renderer through the robot panel's camera (it follows
+  the torso, the robot filling the frame: :class:`ppg_viz.robot.RobotCamera`), under
+  ``eval/<mode>/episode_<k>/camera``.
 
 Seeded: episode k of a model resets its env with a seed from ``(seed, k)`` and draws its
 action noise from a generator of ``(seed, k)``, so the same command gives the same numbers.
@@ -155,15 +157,19 @@ def record_episodes(run_dir: Path, config: Any, policy: GaussianPolicy, *, seed:
     import rerun.blueprint as rrb
 
     from ppg_core.envs import quiet_native_output, register_envs
+    from ppg_core.sim import probe_for
 
-    from ..robot import encode_png
+    from ..rerun.streams import APPLICATION_ID
+    from ..robot import RobotCamera, encode_png
 
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless OpenGL for MuJoCo (osmesa fails on these machines)
     register_envs()
     with quiet_native_output():
         env = gym.make(config.env, render_mode="rgb_array", max_episode_steps=config.max_episode_steps)
+        env.reset(seed=seed)  # pybullet builds the scene on the first reset; each episode resets with its own seed
+    camera = RobotCamera(env, probe_for(env))  # the training view's camera: the robot fills the frame
     path = run_dir / "eval.rrd"
-    recording = rr.RecordingStream("ppg_viz", recording_id=f"{run_dir.name}-eval")
+    recording = rr.RecordingStream(APPLICATION_ID, recording_id=f"{run_dir.name}-eval")
     recording.save(str(path))
     recording.send_recording_name(f"eval {config.algo} {config.env} seed {config.seed}")
     # One named view per episode: the entity paths alone all end in ".../episode_0/camera".
@@ -172,7 +178,15 @@ def record_episodes(run_dir: Path, config: Any, policy: GaussianPolicy, *, seed:
         for mode in MODES
         for k in range(count)
     ]
-    recording.send_blueprint(rrb.Blueprint(rrb.Grid(*views), collapse_panels=False))
+    recording.send_blueprint(
+        rrb.Blueprint(
+            rrb.Grid(*views),
+            rrb.BlueprintPanel(state="collapsed"),
+            rrb.SelectionPanel(state="collapsed"),
+            rrb.TimePanel(state="collapsed", timeline="frame"),
+            collapse_panels=False,
+        )
+    )
     try:
         for mode in MODES:
             for k in range(count):
@@ -180,9 +194,7 @@ def record_episodes(run_dir: Path, config: Any, policy: GaussianPolicy, *, seed:
 
                 def log_frame(step: int, entity: str = entity) -> None:
                     recording.set_time("frame", sequence=step)
-                    recording.log(
-                        entity, rr.EncodedImage(contents=encode_png(np.asarray(env.render())), media_type="image/png")
-                    )
+                    recording.log(entity, rr.EncodedImage(contents=encode_png(camera.render()), media_type="image/png"))
 
                 with quiet_native_output():  # pybullet prints on every render connect
                     run_episode(env, policy, mode, seed, k, on_frame=log_frame)

@@ -24,16 +24,12 @@ import rerun.blueprint as rrb
 
 from ppg_core.algorithms import algorithm
 
-from ..palette import AXIS_LINE
-from ..plane_geometry import X_EXTENT, Y_EXTENT, PlaneLines
-from ..rerun.blueprint import plane_bounds
-from ..rerun.live import HeldStream
-from ..rerun.plane import log_clip, log_plane_frame
+from ..plane_geometry import PlaneLines
+from ..rerun.blueprint import curves, plane_bounds
+from ..rerun.plane import label_points, log_clip, log_plane_frame
+from ..rerun.streams import APPLICATION_ID, Stream
 from .grid_plane import LatestPlane
 from .manifest import RunKey
-
-Stream = rr.RecordingStream | HeldStream
-"""What the layout is logged to: a file's stream, or the grid's held live stream."""
 
 METRICS: dict[str, str] = {"return": "AverageEpRet", "entropy": "Entropy", "kl": "KL"}
 """Entity name -> progress.csv column: the average training return, the policy's entropy, k1 KL."""
@@ -51,8 +47,6 @@ STATUS_PATH = "grid/status"
 """A static TextDocument: every run's state (queued, running, retried, failed, done), its attempt and last error."""
 EVENTS_PATH = "grid/events"
 """A TextLog: grid.log's lines (done, retry, failed) and the live view's own losses, at the run's env_steps and epoch."""
-PLANE_LABEL_AT = np.array([[-0.45 * X_EXTENT, Y_EXTENT + 0.03]], np.float32)
-"""Where a plane's label is drawn: top left, above the axes' end (as a single run's plane)."""
 
 
 def run_root(key: RunKey) -> str:
@@ -72,18 +66,42 @@ def algo_colour(algo: str) -> tuple[int, int, int]:
     return ALGO_COLOURS.get(algo, (120, 120, 120))
 
 
+METRIC_NAMES: dict[str, str] = {"return": "average return", "entropy": "entropy", "kl": "k1 KL"}
+"""What each metric's panel is named for (:data:`METRICS`)."""
+ALGO_COLOUR_NAMES: dict[str, str] = {
+    "ppg": "blue",
+    "ppo": "orange",
+    "vpg": "green",
+    "ppg-nclip": "red",
+    "ppo-nclip": "purple",
+}
+"""The words for :data:`ALGO_COLOURS`, for the panels' names (the curves draw no legend)."""
+
+
+def colour_key(algos: list[str]) -> str:
+    """``ppg blue, vpg green``: which line colour is which algo."""
+    return ", ".join(f"{algo} {ALGO_COLOUR_NAMES.get(algo, 'grey')}" for algo in algos)
+
+
 def grid_blueprint(keys: list[RunKey]) -> rrb.Blueprint:
-    """One curve view per env and metric, each holding every run of that env; beside them one
-    plane tab per run (its latest plane), the runs' states and the grid's events."""
+    """One column of curve views per env (its metrics one above the other, every run of that env
+    in each), on the whole env_steps timeline; beside them one plane tab per run (its latest
+    plane), the runs' states and the grid's events. The first view of a column names the algos'
+    colours."""
     envs = sorted({key.env for key in keys})
-    curves = [
-        rrb.TimeSeriesView(
-            name=f"{env} {metric}",
-            origin="/",
-            contents=[entity_path(key, metric) for key in keys if key.env == env],
+    present = {key.algo for key in keys}
+    algos = [algo for algo in ALGO_COLOURS if algo in present] + sorted(present - set(ALGO_COLOURS))
+    columns = [
+        rrb.Vertical(
+            *(
+                curves(
+                    f"{env} {METRIC_NAMES[metric]}" + (f": {colour_key(algos)}" if index == 0 else ""),
+                    contents=[entity_path(key, metric) for key in keys if key.env == env],
+                )
+                for index, metric in enumerate(METRICS)
+            )
         )
         for env in envs
-        for metric in METRICS
     ]
     # Origin "/" so that the flip-and-magnify transform at each run's plane applies (app/rerun/blueprint.py).
     planes = [
@@ -105,7 +123,7 @@ def grid_blueprint(keys: list[RunKey]) -> rrb.Blueprint:
         row_shares=[3, 2],
     )
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Grid(*curves), side, column_shares=[3, 2]),
+        rrb.Horizontal(rrb.Grid(*columns), side, column_shares=[3, 2]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(state="collapsed", timeline="env_steps", play_state="following"),
@@ -178,7 +196,7 @@ def log_run_plane(
 def log_plane_label(recording: Stream, key: RunKey, text: str) -> None:
     recording.log(
         f"{plane_root(key)}/label",
-        rr.Points2D(PLANE_LABEL_AT, labels=[text], show_labels=True, radii=[-0.1], colors=[AXIS_LINE]),
+        rr.Points2D(**label_points([text])),
     )
 
 
@@ -187,7 +205,7 @@ def write_grid_recording(
 ) -> Path:
     """Write ``path`` from each run's progress.csv rows (runs with no rows are left out) and latest plane."""
     keys = sorted(key for key, frame in progress.items() if not frame.empty)
-    recording = rr.RecordingStream("ppg_viz", recording_id=f"grid-{path.parent.parent.name}")
+    recording = rr.RecordingStream(APPLICATION_ID, recording_id=f"grid-{path.parent.parent.name}")
     recording.save(str(path), default_blueprint=grid_blueprint(keys))
     recording.send_recording_name(f"grid {path.parent.parent.name}")
     for key in keys:

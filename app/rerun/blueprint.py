@@ -2,24 +2,118 @@
 
 The layout ships inside every recording as its default blueprint (docs/recording.md), so a
 stock ``rerun run.rrd`` opens the same view as ``ppg-viz replay``.
+
+Every time-series panel opens on the whole run (:func:`curves`): rerun's own default shows
+about 1,000 timeline units around the time cursor once a timeline spans more than 2,000,
+which on the ``update`` timeline is a dozen epochs. No panel draws a legend, which in a
+small panel covers its curves: each panel's name says which line is which colour.
 """
 
 from __future__ import annotations
 
-import rerun.blueprint as rrb
+from collections.abc import Mapping, Sequence
 
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun.blueprint.api import VisualizerLike
+from rerun.encodings import EntityPathLike
+
+from ppg_core.plane import PointClass
+from ppg_core.records import SnapshotPoints
+
+from ..palette import CLASS_COLOURS, RETURN_COLOURS, Rgba
 from ..plane_geometry import X_EXTENT, Y_EXTENT, Y_MAGNIFICATION
+
+WHOLE_TIMELINE = rr.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+"""A time axis from the timeline's first point to its latest: it grows with a live run and
+shows a whole file in replay, wherever the time cursor is."""
+
+LABEL_MARGIN = 0.17
+"""Room above the axes' top end (in d units) for the plane's label (:data:`ppg_viz.rerun.plane.PLANE_LABEL_AT`)."""
+
+
+PLANE_SHARE, SIDE_SHARE = 1.7, 2.0
+"""The plane's and the side column's shares of the width: the plane is drawn as tall as the view."""
+SIDE_ROWS: dict[str, float] = {"objective": 1.0, "kl": 1.0, "counts": 1.0, "small": 1.2, "tabs": 0.9}
+"""The side column's rows, top to bottom, and their shares of its height: one full-width row per
+curve whose name is long, then a row of :data:`SMALL_PANELS`, then the tabs (events, config, per epoch)."""
+SMALL_PANELS: dict[str, float] = {"entropy": 1.1, "return": 1.0, "robot": 0.9}
+"""The small row's panels, left to right, and their shares of its width."""
 
 
 def plane_bounds() -> rrb.VisualBounds2D:
-    """What a plane view shows: the drawn axes and clip regions, a margin around them, d magnified for display."""
+    """What a plane view shows: the drawn axes and clip regions, a margin around them and room
+    above for the label, d magnified for display. The bounds are in the view's own frame, where
+    +y is down: the display transform at ``plane`` draws d = +0.6 at y = -6."""
     return rrb.VisualBounds2D(
         x_range=[-X_EXTENT - 0.3, X_EXTENT + 0.3],
-        y_range=[-(Y_EXTENT + 0.05) * Y_MAGNIFICATION, (Y_EXTENT + 0.05) * Y_MAGNIFICATION],
+        y_range=[-(Y_EXTENT + LABEL_MARGIN) * Y_MAGNIFICATION, (Y_EXTENT + 0.05) * Y_MAGNIFICATION],
     )
 
 
-def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, library_run: bool = False) -> rrb.Blueprint:
+def curves(
+    name: str,
+    *,
+    origin: str = "/",
+    contents: str | Sequence[str] = "$origin/**",
+    colours: Mapping[str, Rgba] | None = None,
+) -> rrb.TimeSeriesView:
+    """A time-series panel on the whole timeline, zoomable, with no legend.
+
+    ``colours`` (entity path -> colour) colours lines whose recording sets no colour of its own,
+    so that ``name`` can say which line is which.
+    """
+    overrides: dict[EntityPathLike, VisualizerLike] = {
+        f"/{path.lstrip('/')}": rr.SeriesLines(colors=[colour]) for path, colour in (colours or {}).items()
+    }
+    return rrb.TimeSeriesView(
+        origin=origin,
+        contents=contents,
+        name=name,
+        axis_x=rrb.TimeAxis(view_range=WHOLE_TIMELINE),
+        plot_legend=rrb.PlotLegend(visible=False),
+        overrides=overrides or None,
+    )
+
+
+COUNT_COLOURS: dict[str, Rgba] = {
+    "counts/q1": CLASS_COLOURS[PointClass.Q1],
+    "counts/q2": CLASS_COLOURS[PointClass.Q2],
+    "counts/q3": CLASS_COLOURS[PointClass.Q3],
+    "counts/q4": CLASS_COLOURS[PointClass.Q4],
+    "counts/axis": CLASS_COLOURS[PointClass.AXIS],
+    "counts/clip_upper": CLASS_COLOURS[PointClass.Q1_CLIPPED],
+    "counts/clip_lower": CLASS_COLOURS[PointClass.Q3_CLIPPED],
+    "counts/outside_band": (20, 20, 20, 255),
+    **{
+        f"counts/reference/{rule}_clip_{side}": (170, 170, 170, 255)
+        for rule in ("ppg", "ppo")
+        for side in ("upper", "lower")
+    },
+}
+"""The counts in their points' own class colours, so the plane is their key; a library's run's
+``outside_band`` black, and its clips under the other rule grey."""
+
+
+EPOCH_PANELS = (
+    ("stop_iteration", "stop iteration"),
+    ("explained_variance", "explained variance"),
+    ("value_loss", "value loss"),
+    ("policy_std", "policy std"),
+    ("length", "episode length"),
+    ("steps_per_second", "steps per second"),
+)
+"""The per-epoch tabs: ``epoch/<name>`` and its title."""
+TOKEN_EPOCH_PANELS = (
+    ("clipped_low_fraction", "clipped low"),
+    ("clipped_high_fraction", "clipped high"),
+    ("length", "completion length"),
+    ("stop_iteration", "steps per batch"),
+)
+"""An LLM trainer's per-generation-batch tabs."""
+
+
+def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, points: SnapshotPoints = "iteration") -> rrb.Blueprint:
     """The layout: the plane big on the left, curves and the robot on the right.
 
     The plane has two tabs. "snapshot" shows the snapshot at the time cursor: play the
@@ -27,16 +121,20 @@ def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, library_ru
     every iteration of the epoch at the cursor at once (a range query over that epoch),
     so selecting an epoch shows how its cloud spread iteration by iteration.
 
-    A library's run (``library_run``, :mod:`ppg_viz.api`) names its counts for what they are
-    beside SB3's clip fraction and adds the first-step health check.
+    ``points`` is the run's producer's (:class:`ppg_core.records.Producer`): a library's
+    minibatch loop (``loss``, ``rollout``: :mod:`ppg_viz.api`) names its counts for what they
+    are beside SB3's clip fraction and adds the first-step health check; an LLM trainer's
+    tokens (``tokens``: :mod:`ppg_viz.trl`) add TRL's clip region and the entropy of each class's
+    tokens, and draw the reward per generation batch where a robot would be.
     """
+    library_run, tokens = points in ("loss", "rollout"), points == "tokens"
     # The views' origin is "/" so that the flip-and-magnify transform logged at "plane" is
     # applied (rerun draws a view in its origin's own frame, ignoring a transform there).
     bounds = plane_bounds()
     snapshot = rrb.Spatial2DView(
         origin="/",
         contents="/plane/**",
-        name="snapshot: x = A-hat, y = d = log pi - log pi_old (y x10)",
+        name="plane: snapshot at the cursor",
         background=(255, 255, 255, 255),
         visual_bounds=bounds,
     )
@@ -46,54 +144,49 @@ def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, library_ru
     whole_epoch = rrb.Spatial2DView(
         origin="/",
         contents=["/plane/points", "/plane/axes/**"],
-        name="whole epoch: every iteration of the selected epoch (epoch timeline)",
+        name="whole epoch (epoch timeline)",
         background=(255, 255, 255, 255),
         visual_bounds=bounds,
         time_ranges=[this_epoch],
     )
     plane = rrb.Tabs(snapshot, whole_epoch, active_tab=active_plane_tab)
-    curves = rrb.Vertical(
-        rrb.TimeSeriesView(origin="objective", name="objective: L_pos (green), L_neg (blue), L (red)"),
-        rrb.TimeSeriesView(origin="kl", name="KL estimators and the early-stop target"),
-        rrb.TimeSeriesView(origin="entropy", name="entropy per action dimension"),
-        rrb.TimeSeriesView(
-            origin="counts",
-            name=(
-                "counts: quadrants, PPO's clips, outside_band = |r - 1| > eps (SB3's clip_fraction x N)"
-                if library_run
-                else "quadrant and clip counts"
-            ),
-        ),
+    counts = curves(
+        "counts as the plane; black: |r-1| > eps (SB3's clip_fraction x N); grey: other rule's clips"
+        if library_run
+        else "token counts as the plane; TRL's clips: upper, lower, region, two-sided; all tokens"
+        if tokens
+        else "counts per class, in the plane's colours: Q1, Q2, Q3, Q4, on the axis, clipped",
+        origin="counts",
+        colours=COUNT_COLOURS,
     )
-    right = rrb.Vertical(
-        rrb.Spatial2DView(origin="robot", name="robot"),
-        rrb.TimeSeriesView(origin="epoch/return", name="episode return per epoch"),
-        rrb.Tabs(
-            *(
-                [rrb.TimeSeriesView(origin="health", name="health: largest |d| at each roll-out's first step")]
-                if library_run
-                else []
+    epoch_panels = TOKEN_EPOCH_PANELS if tokens else EPOCH_PANELS
+    per_epoch = [curves(title, origin=f"epoch/{name}") for name, title in epoch_panels]
+    side = rrb.Vertical(
+        curves("objective: L_pos green, L_neg blue, L red", origin="objective"),
+        curves("KL: k1 green, k3 amber, exact red, reverse brown, mean d grey, target dark grey", origin="kl"),
+        counts,
+        rrb.Horizontal(
+            curves("entropy per token" if tokens else "entropy per dimension", origin="entropy"),
+            curves(
+                "reward per batch" if tokens else "return per epoch",
+                origin="epoch/return",
+                colours={f"epoch/return/{name}": colour for name, colour in RETURN_COLOURS.items()},
             ),
+            curves("TRL clip ratios", origin="trl") if tokens else rrb.Spatial2DView(origin="robot", name="robot"),
+            column_shares=list(SMALL_PANELS.values()),
+        ),
+        rrb.Tabs(
+            *([curves("first-step max |d|", origin="health")] if library_run else []),
             rrb.TextLogView(origin="run/events", name="events"),
             rrb.TextDocumentView(origin="run/config", name="config"),
-            rrb.TimeSeriesView(
-                origin="epoch",
-                contents=[
-                    "epoch/stop_iteration",
-                    "epoch/explained_variance",
-                    "epoch/policy_std",
-                    "epoch/steps_per_second",
-                    "epoch/value_loss",
-                    "epoch/length",
-                ],
-                name="epoch",
-            ),
+            *per_epoch,
         ),
+        row_shares=list(SIDE_ROWS.values()),
     )
     return rrb.Blueprint(
-        rrb.Horizontal(plane, curves, right, column_shares=[2.2, 1.4, 1.4]),
+        rrb.Horizontal(plane, side, column_shares=[PLANE_SHARE, SIDE_SHARE]),
         rrb.BlueprintPanel(state="collapsed"),
-        rrb.SelectionPanel(state="expanded"),
-        rrb.TimePanel(state="expanded", timeline=timeline),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=timeline),
         collapse_panels=False,
     )

@@ -8,11 +8,14 @@ shapes come from :mod:`ppg_viz.plane_geometry`, as the viser views' do.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import textwrap
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import rerun as rr
 
 from ppg_core.plane import PointClass
+from ppg_core.settings import KeepSchedule
 
 from ..palette import AXIS_LINE, CLASS_COLOURS, CLIP_LINE, CLIP_REGION, REFERENCE_LINE
 from ..plane_geometry import (
@@ -33,6 +36,58 @@ from ..plane_geometry import (
 
 if TYPE_CHECKING:
     from .live import HeldStream
+
+PLANE_LABEL_AT = np.array([[0.0, Y_EXTENT + 0.09]], np.float32)
+"""Where a plane's label is drawn (a run's, a grid run's): centred above the axes' top end, in
+the room the view keeps there (:data:`ppg_viz.rerun.blueprint.LABEL_MARGIN`)."""
+LABEL_LINE_CHARS = 52
+"""A label's longest line: rerun wraps no label (it draws each of its lines centred on its point
+and cuts what overflows the view); 52 characters (about 300 pixels) fit a plane view 400 pixels wide
+(tests/test_browser.py sees it at 1280x800)."""
+LABEL_LINES = 2
+"""A label's most lines: the room above the axes holds two in the smallest plane view."""
+
+
+def wrap(text: str) -> list[str]:
+    """``text`` in lines of at most :data:`LABEL_LINE_CHARS`, broken between words only ("roll-out" stays whole)."""
+    return textwrap.wrap(text, LABEL_LINE_CHARS, break_on_hyphens=False)
+
+
+def label_text(text: str) -> str:
+    """``text`` broken into lines that fit a plane view (its own line breaks kept), the end of a
+    longer one cut with "..."."""
+    lines = [line for paragraph in text.splitlines() for line in wrap(paragraph) or [""]]
+    if len(lines) > LABEL_LINES:
+        rest = " ".join(lines[LABEL_LINES - 1 :])
+        lines = [*lines[: LABEL_LINES - 1], textwrap.shorten(rest, LABEL_LINE_CHARS, placeholder=" ...")]
+    return "\n".join(lines)
+
+
+def label_points(texts: list[str], colour: tuple[int, ...] = AXIS_LINE) -> dict[str, Any]:
+    """The ``Points2D`` fields of the plane's label, one text per row (``Points2D(**...)`` or ``.columns``)."""
+    count = len(texts)
+    return {
+        "positions": np.tile(PLANE_LABEL_AT, (count, 1)),
+        "labels": [label_text(text) for text in texts],
+        "show_labels": [True] * count,
+        "radii": np.full(count, -0.1, np.float32),
+        "colors": np.tile(np.array(colour, np.uint8), (count, 1)),
+    }
+
+
+def last_kept_epoch(epoch: int, kept: KeepSchedule) -> int:
+    """The latest epoch up to ``epoch`` whose cloud run.rrd keeps (epoch 0 always is)."""
+    return next(earlier for earlier in range(epoch, -1, -1) if kept.keeps(earlier))
+
+
+def kept_elsewhere_label(epoch: int, kept: KeepSchedule) -> str:
+    """The replayed plane's label at an epoch whose cloud run.rrd does not keep: whose points it draws."""
+    first = "0" if kept.first_epochs <= 1 else f"0-{kept.first_epochs - 1}"
+    return (
+        f"epoch {epoch}: run.rrd keeps no cloud of it\n"
+        f"the points are epoch {last_kept_epoch(epoch, kept)}'s (kept: {first}, every {kept.every_epochs}th)"
+    )
+
 
 TICK_HEIGHT = 0.012
 """Half-length of an A tick, in d units."""

@@ -28,7 +28,7 @@ import gymnasium as gym
 
 from ppg_core.sim.bullet import BulletLayout, BulletProbe, _bullet_supported
 from ppg_core.sim.mujoco import MujocoProbe, _mujoco_supported
-from ppg_core.sim.probe import POSE_SIZE, Shape, ShapeKind, SimulatorProbe, pose_shapes
+from ppg_core.sim.probe import POSE_SIZE, Shape, ShapeKind, SimulatorProbe, pose_shapes, robot_bounds
 from ppg_core.sim.quaternions import (
     compose_poses,
     quaternion_conjugate,
@@ -56,6 +56,7 @@ __all__ = [
     "quaternion_multiply",
     "quaternion_rotate",
     "quaternion_to_matrix",
+    "robot_bounds",
     "wxyz_to_xyzw",
     "xyzw_to_wxyz",
 ]

@@ -8,7 +8,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from ppg_core.sim.quaternions import compose_poses
+from ppg_core.sim.quaternions import compose_poses, quaternion_to_matrix
 
 ShapeKind = Literal["box", "sphere", "capsule", "cylinder", "ellipsoid", "mesh"]
 
@@ -74,3 +74,27 @@ def pose_shapes(shapes: Sequence[Shape], body_poses: np.ndarray) -> np.ndarray:
     rows = np.array([shape.body for shape in shapes])
     local = np.array([(*shape.position, *shape.quaternion) for shape in shapes], dtype=np.float64)
     return compose_poses(body_poses[rows], local)
+
+
+def half_extents(shape: Shape, rotation: np.ndarray) -> np.ndarray:
+    """float64 ``[3]``: how far (m) the shape reaches from its centre along world x, y, z, given
+    its world ``rotation`` ``[3, 3]`` (exact for boxes, capsules and spheres, never short for
+    cylinders and ellipsoids)."""
+    size = np.asarray(shape.size, dtype=np.float64)
+    if shape.kind in ("capsule", "cylinder"):
+        radius, half_length = size
+        return np.abs(rotation[:, 2]) * half_length + radius
+    if shape.kind in ("box", "ellipsoid"):
+        return np.abs(rotation) @ size
+    return np.full(3, size.max() if size.size else 0.0)
+
+
+def robot_bounds(shapes: Sequence[Shape], body_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float64 ``([3], [3])``: the lowest and highest world x, y, z (m) the robot's shapes reach at
+    these poses."""
+    if not shapes:
+        return np.zeros(3), np.zeros(3)
+    poses = pose_shapes(shapes, body_poses)
+    rotations = quaternion_to_matrix(poses[:, 3:])
+    reach = np.array([half_extents(shape, rotation) for shape, rotation in zip(shapes, rotations, strict=True)])
+    return (poses[:, :3] - reach).min(axis=0), (poses[:, :3] + reach).max(axis=0)

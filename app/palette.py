@@ -18,6 +18,7 @@ CLASS_COLOURS: Final[dict[int, Rgba]] = {
     PointClass.Q3_CLIPPED: (160, 185, 240, 255),
     PointClass.Q4: (200, 50, 160, 255),
     PointClass.AXIS: (130, 130, 130, 255),
+    PointClass.Q2_CLIPPED: (245, 195, 150, 255),
 }
 
 # The paper's Fig. 1: green for A >= 0, blue for A < 0, red for all.
@@ -34,6 +35,12 @@ KL_COLOURS: Final[dict[str, Rgba]] = {
     "exact": (220, 40, 40, 255),
     "exact_reverse": (160, 60, 60, 255),
     "target": (90, 90, 90, 255),
+}
+# An epoch's episode returns: the mean dark, the min and max about it pale.
+RETURN_COLOURS: Final[dict[str, Rgba]] = {
+    "mean": (30, 30, 30, 255),
+    "min": (170, 170, 170, 255),
+    "max": (170, 170, 170, 255),
 }
 CLIP_LINE: Final[Rgba] = (30, 30, 200, 255)
 CLIP_REGION: Final[Rgba] = (60, 90, 230, 70)

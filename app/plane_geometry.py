@@ -34,7 +34,9 @@ Box = tuple[float, float, float, float]
 
 def reference_rules(rule: ClipRule) -> tuple[ClipRule, ...]:
     """The other rules drawn faintly beside a run's own: PPO's beside PPG's, PPG's beside PPO's,
-    both beside a run that clips nothing (VPG, PPG-NCLIP)."""
+    both beside a run that clips nothing (VPG, PPG-NCLIP), none beside TRL's ratio clip."""
+    if rule.name == "ratio":  # its lines are its own: no other rule shares its settings' meaning
+        return ()
     return tuple(other for other in (PPG_CLIP, PPO_CLIP) if other is not rule)
 
 
@@ -54,7 +56,8 @@ class PlaneLines:
     @classmethod
     def of_run(cls, rule: ClipRule, upper: float, lower: float, clip_ratio: float) -> PlaneLines:
         """A run's lines, with the first of its :func:`reference_rules` drawn faintly."""
-        return cls(rule, upper, lower, clip_ratio, faint_rule=reference_rules(rule)[0])
+        references = reference_rules(rule)
+        return cls(rule, upper, lower, clip_ratio, faint_rule=references[0] if references else None)
 
     @classmethod
     def of_settings(cls, rule: ClipRule, settings: Settings) -> PlaneLines:

@@ -50,6 +50,9 @@ class PointClass:
     Q3_CLIPPED: Final = 5
     Q4: Final = 6
     AXIS: Final = 7
+    Q2_CLIPPED: Final = 8
+    """A < 0, d above a two-sided clip's line (INTELLECT-2's delta in TRL): never from
+    :func:`classify_points`, only from a producer whose loss has such a clip."""
 
     NAMES: Final[dict[int, str]] = {
         1: "Q1",
@@ -59,7 +62,10 @@ class PointClass:
         5: "Q3 clipped",
         6: "Q4",
         7: "on axis",
+        8: "Q2 clipped",
     }
+    OF_A_RULE: Final[tuple[int, ...]] = (1, 2, 3, 4, 5, 6, 7)
+    """The classes :func:`classify_points` gives under a rule's two lines (all but ``Q2_CLIPPED``)."""
 
 
 def classify_points(adv: np.ndarray, log_ratio: np.ndarray, *, upper_line: float, lower_line: float) -> np.ndarray:
@@ -204,5 +210,16 @@ PPO_CLIP = ClipRule(
     counted=lambda counts: (counts.ppo_clip_upper, counts.ppo_clip_lower),
 )
 NO_CLIP = ClipRule("none", thresholds=lambda settings: (math.inf, -math.inf), counted=lambda counts: (0, 0))
-CLIP_RULES: Mapping[str, ClipRule] = {rule.name: rule for rule in (PPG_CLIP, PPO_CLIP, NO_CLIP)}
+RATIO_CLIP = ClipRule(
+    "ratio",
+    thresholds=lambda settings: (settings.upper, settings.lower),  # d = log(1 + eps_high) and d = log(1 - eps_low)
+    counted=lambda counts: (counts.ppo_clip_upper, counts.ppo_clip_lower),
+)
+"""PPO's ratio clip with a bound of its own on each side, as TRL's GRPO applies it (DAPO's
+clip-higher: ``epsilon``, ``epsilon_high``): a Q1 point (A > 0) is clipped above
+``d = log(1 + eps_high)``, a Q3 point below ``d = log(1 - eps_low)``. A run under it records
+the two lines in d as ``Settings.upper`` and ``Settings.lower``, and its producer counts the
+points its loss clips itself (``PlaneCounts.ppo_clip_*``: the run's one PPO clip; its ppg
+fields hold the same, the rule having one pair of lines; tests/test_trl.py pins them to TRL's log)."""
+CLIP_RULES: Mapping[str, ClipRule] = {rule.name: rule for rule in (PPG_CLIP, PPO_CLIP, NO_CLIP, RATIO_CLIP)}
 """By name, for reading a recording's rule back."""

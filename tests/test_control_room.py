@@ -84,7 +84,7 @@ def test_plane_series_match_the_classes_of_the_recording(tmp_path) -> None:
     Trainer(config, run_dir=tmp_path / "run", observers=[recorder]).run()
     record = recorder.iterations[-1]
     data = plane_columns(record.advantages, record.log_ratio, record_lines(record, "ppg"))
-    class_ids = list(PointClass.NAMES)
+    class_ids = list(PointClass.OF_A_RULE)
     x = data[0]
     assert np.all(np.diff(x) >= 0), "uPlot needs x ascending"
     counts = record.stats.counts

@@ -153,3 +153,27 @@ def test_every_command_runs_and_exits_cleanly_from_the_install(installed: tuple[
     assert opened.returncode == 0 and CRASH not in opened.stderr, opened.stderr
     bad = ppg_viz(installed, "replay", str(run / "missing.rrd"), "--no-open")
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "no such file" in bad.stderr
+
+
+def test_the_trl_extra_changes_nothing_installed_beside_trl() -> None:
+    """``pip install 'ppg-viz[trl]'`` beside trl 1.20.0 and its transformers: every requirement
+    ppg-viz and its ``trl`` extra share with trl's environment (torch, transformers, numpy, ...)
+    accepts the versions installed here, so pip has nothing to change; trl's own hold too."""
+    import tomllib
+    from importlib.metadata import PackageNotFoundError, distribution, version
+
+    from packaging.requirements import Requirement
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    ours = [Requirement(text) for text in [*project["dependencies"], *project["optional-dependencies"]["trl"]]]
+    assert [str(requirement) for requirement in ours if requirement.name == "trl"] == ["trl==1.20.0"]
+    assert not [requirement for requirement in ours if requirement.name in ("transformers", "torch") and "==" in str(requirement)]
+    theirs = [Requirement(text) for text in distribution("trl").requires or []]
+    for requirement in [*ours, *theirs]:
+        if requirement.marker is not None:
+            continue
+        try:
+            installed = version(requirement.name)
+        except PackageNotFoundError:
+            continue  # an optional part trl does not need here
+        assert requirement.specifier.contains(installed, prereleases=True), (requirement, installed)

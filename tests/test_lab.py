@@ -58,7 +58,7 @@ def test_the_recorded_side_is_the_record_exactly_and_is_drawn(lab_run) -> None:
     expected = plane_columns(recorded[-1].advantages, recorded[-1].log_ratio, lab.recorded.lines())
     shown = lab.recorded_plane.data
     assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(shown, expected, strict=True))
-    clipped_shown = int(np.isfinite(shown[1 + list(PointClass.NAMES).index(PointClass.Q1_CLIPPED)]).sum())
+    clipped_shown = int(np.isfinite(shown[1 + list(PointClass.OF_A_RULE).index(PointClass.Q1_CLIPPED)]).sum())
     assert clipped_shown == recorded[-1].stats.counts.ppg_clip_upper
 
 

@@ -53,7 +53,7 @@ def plane_columns(
     upper, lower = lines.lines(lines.rule)
     classes = classify_points(x32, y32, upper_line=upper, lower_line=lower)
     x, y = x32.astype(np.float64), y32.astype(np.float64)
-    columns = [np.where(classes == class_id, y, np.nan) for class_id in PointClass.NAMES]
+    columns = [np.where(classes == class_id, y, np.nan) for class_id in PointClass.OF_A_RULE]
 
     def line(value: float, side: np.ndarray) -> np.ndarray:
         return np.where(side, value if math.isfinite(value) else np.nan, np.nan)
@@ -69,8 +69,8 @@ def plane_columns(
 def plane_series(highlight_label: str | None = None) -> tuple[uplot.Series, ...]:
     """The series that go with :func:`plane_columns` (x first; a last one for highlighted points if labelled)."""
     series = [uplot.Series(label="A-hat")]
-    for class_id, name in PointClass.NAMES.items():
-        colour = css(CLASS_COLOURS[class_id])
+    for class_id in PointClass.OF_A_RULE:
+        name, colour = PointClass.NAMES[class_id], css(CLASS_COLOURS[class_id])
         series.append(
             uplot.Series(
                 label=name,

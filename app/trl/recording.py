@@ -1,0 +1,280 @@
+"""TRL's snapshots as a run of the one run contract: ``config.json``, ``progress.csv`` and
+``events.jsonl`` through :class:`ppg_core.run_files.RunFiles`, ``run.rrd`` through the
+trainer's own recorder, the run's :class:`ppg_core.records.Producer` said once at its start.
+
+What the records hold (docs/recording.md, "A TRL run"):
+
+- a roll-out (``epoch``) is a generation batch; a snapshot is one ``_compute_loss`` call (a
+  micro-batch), its ``pass`` TRL's iteration over the batch (``num_iterations``), its
+  ``minibatch`` TRL's micro-step; ``env_steps`` counts the completions generated so far;
+- a point is a completion token (a completion at sequence level) at (A, d) as the loss
+  computed them, classed under TRL's own rule (:data:`ppg_core.plane.RATIO_CLIP`'s lines, A > 0
+  strictly for the high clip, delta's two-sided clip as ``Q2 clipped``);
+- the counts are over every token, the points at most ``max_points`` of them (an even
+  subsample, said on the plane); the objective and the KL estimators are over the points drawn;
+- ``counts/clip_upper``, ``counts/clip_lower`` and ``counts/clip_region`` equal TRL's logged
+  ``clip_ratio/high_mean``, ``low_mean`` and ``region_mean`` times the tokens
+  (tests/test_trl.py); ``entropy/<class>`` is the mean entropy of the tokens of each class.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ppg_core.diagnostics import snapshot_statistics
+from ppg_core.plane import PlaneCounts, PointClass
+from ppg_core.progress_tables import TOKEN_TABLE
+from ppg_core.records import (
+    EpochBatch,
+    EventRecord,
+    IterationRecord,
+    Producer,
+    QueuedObserver,
+    RunInfo,
+    TokenRolloutRecord,
+    frozen_array,
+)
+from ppg_core.run_files import RunFiles, RunFolderError
+from ppg_core.settings import Settings
+
+from ..plane_logger.at_exit import close_at_exit, closed
+from ..rerun.recorder import PlaneBudget, RerunRecorder
+from .rule import TrlClipRule
+from .snapshot import Sink, TokenSnapshot, TrlRunFacts
+
+CLASS_PATHS = {class_id: name.lower().replace(" ", "_") for class_id, name in PointClass.NAMES.items()}
+"""``entropy/<class>``'s names: ``q1``, ``q1_clipped``, ..., ``on_axis``."""
+
+
+def run_settings(rule: TrlClipRule) -> tuple[str, Settings]:
+    """The plane's rule and settings for a TRL loss type: TRL's own lines in d where its loss
+    clips (``ratio``), none where it does not (sapo, vespo: docs/integrations.md's table)."""
+    if not math.isfinite(rule.upper_line) and not math.isfinite(rule.lower_line):
+        return "none", Settings(clip_ratio=min(rule.epsilon_low, 0.99), target_kl=None)
+    upper = rule.upper_line if math.isfinite(rule.upper_line) else math.inf
+    lower = rule.lower_line if math.isfinite(rule.lower_line) else -math.inf
+    return "ratio", Settings(upper=upper, lower=lower, clip_ratio=min(rule.epsilon_low, 0.99), target_kl=None)
+
+
+class TrlRecording:
+    """The sink of :func:`ppg_viz.trl.watch`: each snapshot into the run folder and ``run.rrd``."""
+
+    def __init__(self, out: Path, facts: TrlRunFacts) -> None:
+        if out.exists():
+            raise RunFolderError(f"{out} exists: give a new folder (a run is never overwritten)", errno_code=None)
+        rule_name, self.settings = run_settings(facts.rule)
+        self.rule = facts.rule
+        self.producer = Producer(
+            name="trl",
+            version=facts.versions.get("trl", "unknown"),
+            clip_rule=rule_name,
+            points="tokens",
+            iteration=f"one micro-batch's _compute_loss in {facts.library} (loss {facts.rule.loss_type})",
+            advantage_normalisation="per group of completions of one prompt (TRL's scale_rewards)",
+        )
+        config: dict[str, Any] = {
+            "source": "trl",
+            "source_version": self.producer.version,
+            "trainer": facts.library,
+            "points": "tokens",
+            "points_meaning": self.producer.points_meaning,
+            "rule": rule_name,
+            "upper_line": self.settings.upper,
+            "lower_line": self.settings.lower,
+            "delta_line": facts.rule.delta_line,
+            "max_points": facts.max_points,
+            "seed": facts.seed,
+            **facts.config,
+        }
+        self.files = RunFiles.create_folder(out, config, TOKEN_TABLE)
+        # Behind a queue, as the trainer's: the sink runs on the training thread, the I/O on the recorder's.
+        self.recorder = QueuedObserver(RerunRecorder(out / "run.rrd", budget=PlaneBudget(max_points=facts.max_points)))
+        self.recorder.on_run_start(
+            RunInfo(
+                config=config, producer=self.producer, env_id=facts.library, start_epoch=0, run_dir=str(out),
+                versions=dict(facts.versions), settings=self.settings,
+            )
+        )  # fmt: skip
+        self.update = 0
+        self.completions = 0
+        self._batch: list[TokenSnapshot] = []
+        self._rewards: dict[int, tuple[float, int]] = {}
+        """The current generation's completions seen: reward and length, by completion number."""
+        self._said: set[str] = set()
+        self._started = time.monotonic()
+        self.closed = False
+        close_at_exit(self)
+
+    def __call__(self, snapshot: TokenSnapshot) -> None:
+        if self._batch and snapshot.generation != self._batch[-1].generation:
+            self._end_generation()
+        self._batch.append(snapshot)
+        for completion, reward, length in zip(
+            snapshot.completion_index.tolist(), snapshot.reward.tolist(), snapshot.completion_length.tolist(),
+            strict=True,
+        ):  # fmt: skip
+            self._rewards[completion] = (reward, length)
+        self.completions = max(self.completions, int(snapshot.completion_index.max(initial=-1)) + 1)
+        if snapshot.message and snapshot.message not in self._said:  # the whole text, once: run/events
+            self._said.add(snapshot.message)
+            self._event(snapshot, "on_policy" if snapshot.on_policy else "health", snapshot.message)
+        self.recorder.on_iteration(self._record(snapshot))
+
+    def _record(self, snapshot: TokenSnapshot) -> IterationRecord:
+        advantages = torch.tensor(snapshot.advantages, dtype=torch.float32)
+        d = torch.tensor(snapshot.log_ratio, dtype=torch.float32)
+        ratio = torch.exp(d.double())
+        if snapshot.rule.has_min_clip:  # the loss's clipped surrogate at the drawn points
+            low, high = 1 - snapshot.rule.epsilon_low, 1 + snapshot.rule.epsilon_high
+            terms = torch.minimum(ratio * advantages.double(), torch.clamp(ratio, low, high) * advantages.double())
+        else:
+            terms = ratio * advantages.double()
+        tokens = sum(snapshot.class_tokens.values())
+        entropy_sum = sum(snapshot.class_entropy[key] * snapshot.class_tokens.get(key, 0) for key in snapshot.class_entropy)
+        statistics = snapshot_statistics(
+            advantages=advantages, log_ratio=d, terms=terms, settings=self.settings, kl_exact=math.nan,
+            kl_exact_reverse=math.nan, entropy=entropy_sum / tokens if tokens else math.nan,
+        )  # fmt: skip
+        statistics = dataclasses.replace(statistics, counts=whole_counts(snapshot))
+        batch = EpochBatch(
+            epoch=snapshot.generation,
+            advantages=frozen_array(np.asarray(snapshot.advantages, np.float32)),
+            env_index=frozen_array(np.asarray(snapshot.group_index, np.int32)),
+            step_index=frozen_array(np.asarray(snapshot.position_in_completion, np.int32)),
+            episode_index=frozen_array(np.asarray(snapshot.completion_index, np.int64)),
+            facts=token_facts(snapshot),
+        )
+        record = IterationRecord(
+            update=self.update,
+            epoch=snapshot.generation,
+            iteration=len(self._batch) - 1,
+            env_steps=self.completions,
+            batch=batch,
+            log_ratio=frozen_array(np.asarray(snapshot.log_ratio, np.float32)),
+            stats=statistics,
+            early_stop=False,
+            final=False,
+            settings=self.settings,
+            pass_index=snapshot.iteration,
+            minibatch=snapshot.micro_step,
+            class_ids=frozen_array(np.asarray(snapshot.class_ids, np.uint8)),
+            note=plane_note(snapshot),
+            producer_scalars=token_scalars(snapshot),
+        )
+        self.update += 1
+        return record
+
+    def _end_generation(self) -> None:
+        batch, self._batch = self._batch, []
+        rewards, self._rewards = self._rewards, {}
+        tokens = sum(snapshot.counts.points for snapshot in batch)
+        record = TokenRolloutRecord(
+            epoch=batch[-1].generation,
+            env_steps=self.completions,
+            last_update=self.update - 1,
+            episode_returns=frozen_array(np.array([reward for reward, _ in rewards.values()], np.float64)),
+            episode_lengths=frozen_array(np.array([length for _, length in rewards.values()], np.float64)),
+            stop_iteration=len(batch),
+            wall_secs=time.monotonic() - self._started,
+            passes=max(snapshot.iteration for snapshot in batch) + 1,
+            tokens=tokens,
+            clipped_low_fraction=sum(snapshot.counts.low for snapshot in batch) / tokens if tokens else math.nan,
+            clipped_high_fraction=sum(snapshot.counts.high for snapshot in batch) / tokens if tokens else math.nan,
+            on_policy=all(snapshot.on_policy for snapshot in batch),
+        )
+        self.files.append_epoch(record)
+        self.recorder.on_epoch(record)
+
+    def _event(self, snapshot: TokenSnapshot, kind: Any, message: str) -> None:
+        event = EventRecord(self.update, snapshot.generation, len(self._batch) - 1, kind, message)
+        self.files.append_event(event)
+        self.recorder.on_event(event)
+
+    def close(self) -> None:
+        """The last generation's record, and the file compacted for replay (also at interpreter exit)."""
+        if self.closed:
+            return
+        self.closed = True
+        closed(self)
+        if self._batch:
+            self._end_generation()
+        self.recorder.on_run_end()
+
+
+ON_POLICY_NOTE = "on-policy: d = 0 on every token, the clip cannot act"
+"""The plane's label of an on-policy snapshot (its events say why, and how to get off-policy steps)."""
+
+
+def plane_note(snapshot: TokenSnapshot) -> str:
+    """What the plane's label adds to the snapshot's name: that it is on-policy, or how much of it is drawn."""
+    if snapshot.on_policy:
+        return ON_POLICY_NOTE
+    if snapshot.subsampled:
+        return f"{snapshot.advantages.size:,} of {snapshot.total_points:,} tokens drawn (an even subsample)"
+    return ""
+
+
+def whole_counts(snapshot: TokenSnapshot) -> PlaneCounts:
+    """The snapshot's counts over every point, not the subsample: quadrants from the classes,
+    and the run's one clip (TRL's high and low) as both its PPO and PPG fields (:data:`ppg_core.plane.RATIO_CLIP`)."""
+    points = snapshot.class_points
+
+    def of(*classes: int) -> int:
+        return sum(points.get(class_id, 0) for class_id in classes)
+
+    return PlaneCounts(
+        q1=of(PointClass.Q1, PointClass.Q1_CLIPPED),
+        q2=of(PointClass.Q2, PointClass.Q2_CLIPPED),
+        q3=of(PointClass.Q3, PointClass.Q3_CLIPPED),
+        q4=of(PointClass.Q4),
+        axis=of(PointClass.AXIS),
+        ppg_clip_upper=snapshot.counts.high,
+        ppg_clip_lower=snapshot.counts.low,
+        ppo_clip_upper=snapshot.counts.high,
+        ppo_clip_lower=snapshot.counts.low,
+    )
+
+
+def token_facts(snapshot: TokenSnapshot) -> dict[str, np.ndarray]:
+    """What a selected point shows: its text, where it is in its completion, and its completion's
+    reward and group (plus the advantage, which every run shows)."""
+    return {
+        "token": np.asarray(snapshot.token_text, dtype=str),
+        "position": np.asarray(snapshot.position_in_completion, np.int32),
+        "completion": np.asarray(snapshot.completion_index, np.int64),
+        "completion_length": np.asarray(snapshot.completion_length, np.int32),
+        "reward": np.asarray(snapshot.reward, np.float32),
+        "group": np.asarray(snapshot.group_index, np.int64),
+        "entropy": np.asarray(snapshot.entropy, np.float32),
+    }
+
+
+def token_scalars(snapshot: TokenSnapshot) -> dict[str, float]:
+    """A TRL snapshot's own scalars: the clip counts over every token, TRL's logged means beside
+    ours, the tokens and the mean entropy of each class's tokens."""
+    counts = snapshot.counts
+    values = {
+        "counts/points": float(counts.points),
+        "counts/clip_region": float(counts.region),
+        "counts/clip_two_sided": float(counts.two_sided),
+        **{f"trl/{name}": value for name, value in counts.as_trl_metrics().items()},
+        **{f"trl/logged/{name}": float(value) for name, value in snapshot.trl_logged.items() if "clip" in name},
+    }
+    for class_id, entropy in snapshot.class_entropy.items():
+        values[f"entropy/{CLASS_PATHS[class_id]}"] = float(entropy)
+    return values
+
+
+def recording_sink(out: Path, facts: TrlRunFacts) -> Sink:
+    """The sink :func:`ppg_viz.trl.watch` uses when given none: a run folder at ``out``."""
+    return TrlRecording(Path(out), facts)
+
+
+__all__ = ["TrlRecording", "recording_sink", "run_settings"]

@@ -16,6 +16,7 @@ import math
 import os
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -51,6 +52,18 @@ class ServeOptions:
 
 class Server(Protocol):
     def stop(self) -> None: ...
+
+
+def stop_process_group(process: subprocess.Popen[str], grace_secs: float = 30.0) -> None:
+    """SIGTERM to a started command's process group (its rerun server too), SIGKILL if it is not
+    gone in ``grace_secs`` (for scripts and tests that start ``ppg-viz`` with ``start_new_session``)."""
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGTERM)
+        try:
+            process.wait(timeout=grace_secs)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
 
 
 def port_is_free(host: str, port: int) -> bool:

@@ -19,10 +19,8 @@ About ten minutes on 2 cores, most of it training (each page draws in software):
 from __future__ import annotations
 
 import contextlib
-import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -34,6 +32,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tyro
+
+from ppg_viz.serving import stop_process_group
 
 Picture = Literal["live_view", "control_room", "lesson"]
 """``control_room`` makes whatif_lab.png too (the same page)."""
@@ -81,12 +81,7 @@ def serving(*args: str, url: re.Pattern[str]) -> Iterator[tuple[str, Path]]:
                     return
             raise SystemExit(f"ppg-viz {' '.join(args)} printed no address in 120 s")
         finally:
-            if process.poll() is None:
-                os.killpg(process.pid, signal.SIGTERM)
-                try:
-                    process.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    os.killpg(process.pid, signal.SIGKILL)
+            stop_process_group(process)
 
 
 @contextlib.contextmanager

@@ -13,6 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from ppg_core.records import EpochRecord, MinibatchRolloutRecord, TokenRolloutRecord
 
 TRAINER_COLUMNS = (
@@ -117,17 +119,20 @@ def timing_row(record: EpochRecord) -> list[str]:
     return [str(record.epoch), *map(cell, (*times, record.policy_secs, record.value_secs))]
 
 
+def mean_min_max(values: np.ndarray) -> list[float]:
+    """``[mean, min, max]`` of a roll-out's episode values, NaN each when it has none."""
+    if values.size == 0:
+        return [math.nan] * 3
+    return [float(values.mean()), float(values.min()), float(values.max())]
+
+
 def minibatch_row(record: MinibatchRolloutRecord) -> list[str]:
     returns = record.episode_returns
-    has_episodes = returns.size > 0
-    nan = float("nan")
     values: list[float | int] = [
         record.epoch,
         record.env_steps,
         int(returns.size),
-        float(returns.mean()) if has_episodes else nan,
-        float(returns.min()) if has_episodes else nan,
-        float(returns.max()) if has_episodes else nan,
+        *mean_min_max(returns),
         record.stop_iteration,
         record.passes,
         record.outside_band_fraction,
@@ -138,15 +143,11 @@ def minibatch_row(record: MinibatchRolloutRecord) -> list[str]:
 
 def token_row(record: TokenRolloutRecord) -> list[str]:
     rewards, lengths = record.episode_returns, record.episode_lengths
-    has = rewards.size > 0
-    nan = float("nan")
     values: list[float | int | bool] = [
         record.epoch,
         int(rewards.size),
-        float(rewards.mean()) if has else nan,
-        float(rewards.min()) if has else nan,
-        float(rewards.max()) if has else nan,
-        float(lengths.mean()) if has else nan,
+        *mean_min_max(rewards),
+        float(lengths.mean()) if lengths.size else math.nan,
         record.stop_iteration,
         record.passes,
         record.tokens,

@@ -5,7 +5,6 @@ import io
 import os
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -22,6 +21,7 @@ import pytest
 from PIL import Image
 
 from ppg_core.records import BaseObserver, EpochRecord, EventRecord, IterationRecord, RunInfo
+from ppg_viz.serving import stop_process_group
 
 
 @dataclass
@@ -214,13 +214,7 @@ def start_ppg_viz(*args: str, url: re.Pattern[str] = VIEWER_URL) -> tuple[subpro
 
 def stop_group(process: subprocess.Popen[str]) -> None:
     """SIGTERM to the process's group (its rerun server too), SIGKILL if it is not gone in 30 s."""
-    if process.poll() is None:
-        os.killpg(process.pid, signal.SIGTERM)
-        try:
-            process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
+    stop_process_group(process)
 
 
 @contextlib.contextmanager

@@ -65,11 +65,9 @@ def test_the_wheel_adds_no_module_named_app(installed: tuple[Path, Path]) -> Non
     assert top_level == {"ppg_viz", "ppg_core"}, top_level
 
 
-@pytest.mark.slow
-def test_installing_beside_stable_baselines3_changes_neither_it_nor_gymnasium(tmp_path: Path) -> None:
-    """A fresh venv gets stable-baselines3 2.9.2 from the package index, then the ppg-viz wheel
-    with its dependencies: pip changes neither stable-baselines3's version nor gymnasium's.
-    (Minutes: it downloads or unpacks torch, Ray and the simulators; run with -m slow.)"""
+def install_beside(tmp_path: Path, first: list[str], extra: str, packages: tuple[str, ...]) -> tuple[list[str], list[str]]:
+    """A fresh venv gets ``first`` from the package index, then the ppg-viz wheel (with ``extra``)
+    and its dependencies: ``packages``' versions before and after."""
     wheels, source = tmp_path / "wheels", tmp_path / "source"
     shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(*NOT_SOURCES))
     subprocess.run(
@@ -83,13 +81,31 @@ def test_installing_beside_stable_baselines3_changes_neither_it_nor_gymnasium(tm
     torch_cpu = ["torch==2.13.0", "--extra-index-url", "https://download.pytorch.org/whl/cpu"]
 
     def versions() -> list[str]:
-        read = "from importlib.metadata import version as v; print(v('stable-baselines3'), v('gymnasium'))"
+        read = f"from importlib.metadata import version as v; print(*(v(name) for name in {packages!r}))"
         return subprocess.run([str(venv / "bin" / "python"), "-c", read], capture_output=True, text=True).stdout.split()
 
-    subprocess.run([*pip, "stable-baselines3==2.9.2", *torch_cpu], check=True, capture_output=True, timeout=1800)
+    subprocess.run([*pip, *first, *torch_cpu], check=True, capture_output=True, timeout=1800)
     before = versions()
-    subprocess.run([*pip, str(wheel), *torch_cpu], check=True, capture_output=True, timeout=1800)
-    assert versions() == before and before[0] == "2.9.2", (before, versions())
+    subprocess.run([*pip, f"{wheel}{extra}", *torch_cpu], check=True, capture_output=True, timeout=1800)
+    return before, versions()
+
+
+@pytest.mark.slow
+def test_installing_beside_stable_baselines3_changes_neither_it_nor_gymnasium(tmp_path: Path) -> None:
+    """A fresh venv gets stable-baselines3 2.9.2 from the package index, then the ppg-viz wheel
+    with its dependencies: pip changes neither stable-baselines3's version nor gymnasium's.
+    (Minutes: it downloads or unpacks torch, Ray and the simulators; run with -m slow.)"""
+    before, after = install_beside(tmp_path, ["stable-baselines3==2.9.2"], "", ("stable-baselines3", "gymnasium"))
+    assert after == before and before[0] == "2.9.2", (before, after)
+
+
+@pytest.mark.slow
+def test_installing_the_trl_extra_beside_trl_changes_neither_it_nor_transformers_nor_torch(tmp_path: Path) -> None:
+    """The same for ``ppg-viz[trl]`` beside trl 1.20.0 and transformers 5.27.1: pip changes none
+    of trl's, transformers' or torch's versions."""
+    packages = ("trl", "transformers", "torch")
+    before, after = install_beside(tmp_path, ["trl==1.20.0", "transformers==5.27.1"], "[trl]", packages)
+    assert after == before and before[:2] == ["1.20.0", "5.27.1"], (before, after)
 
 
 def test_the_wheel_asks_nothing_that_stable_baselines3_s_environment_lacks(installed: tuple[Path, Path]) -> None:

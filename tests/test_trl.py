@@ -187,7 +187,7 @@ def test_bit_identical_weights_with_and_without(tmp_path: Path) -> None:
     def run(watched: bool) -> tuple[dict[str, torch.Tensor], torch.Tensor, list[float]]:
         trainer = make_trainer(tmp_path / str(watched), num_iterations=2, max_steps=4)
         if watched:
-            assert plane_trl.watch(trainer, tmp_path / "run", sink=lambda snapshot: None) is not None
+            assert plane_trl.watch(trainer, tmp_path / "run") is not None  # the whole recording, run.rrd too
         trainer.train()
         losses = [entry["loss"] for entry in trainer.state.log_history if "loss" in entry]
         return {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}, torch.get_rng_state(), losses

@@ -48,8 +48,9 @@ def test_same_class_names_and_colours(both_views) -> None:
                 info = entry["class_description"]["info"]
                 packed = info["color"]
                 described[info["id"]] = (info["label"], tuple((packed >> shift) & 255 for shift in (24, 16, 8, 0)))
-    series = room.plane.series[1 : 1 + len(PointClass.NAMES)]
-    for class_id, style in zip(PointClass.NAMES, series, strict=True):
+    # The control room draws the trainer's runs: the classes of a rule's two lines (no Q2 clipped).
+    series = room.plane.series[1 : 1 + len(PointClass.OF_A_RULE)]
+    for class_id, style in zip(PointClass.OF_A_RULE, series, strict=True):
         label, colour = described[class_id]
         assert style["label"] == label == PointClass.NAMES[class_id]
         assert colour == CLASS_COLOURS[class_id] and style["stroke"] == css(colour)
@@ -64,7 +65,7 @@ def test_same_points_in_each_class_and_same_counts(both_views, which: str) -> No
     room.show_record(record)
     shown = room.plane.data
     x = shown[0]
-    for column, class_id in enumerate(PointClass.NAMES, start=1):
+    for column, class_id in enumerate(PointClass.OF_A_RULE, start=1):
         in_class = np.isfinite(shown[column])
         recorded = row["class_id"] == class_id
         viser_points = sorted(zip(x[in_class].round(6), shown[column][in_class].round(6), strict=True))

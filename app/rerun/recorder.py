@@ -16,6 +16,7 @@ while the file's stream never depends on it. The plane's fixed parts are drawn b
 from __future__ import annotations
 
 import functools
+import math
 import sys
 import threading
 import time
@@ -43,7 +44,7 @@ from .blueprint import blueprint
 from .compact import CompactionError, compact_recording
 from .live import LIVE_HANG_SECS, HeldStream
 from .plane import log_clip
-from .run_parts import SCHEMA_VERSION, epoch_scalars, log_fixed_parts, log_kept_elsewhere
+from .run_parts import SCHEMA_VERSION, epoch_scalars, log_fixed_parts, log_kept_elsewhere, send_epoch_columns
 from .snapshots import LIVE_POINTS, PointsSender, send_scalars, set_snapshot_time
 from .streams import APPLICATION_ID, LiveLink, RecordingStreams, Sink, Stream
 
@@ -99,6 +100,10 @@ class RerunRecorder(BaseObserver):
         budget: which snapshots keep their clouds in the file.
         live_sink: where the live stream goes instead of ``live``'s server (a second file: what
             a live view was sent).
+        epoch_flush_secs: the least seconds between two epochs' flushes (the batched snapshots,
+            the file, the live view); 0, the trainer's: every epoch, so that a SIGKILL keeps every
+            finished epoch. An LLM trainer's generation batches end many times a second: flushed
+            each time, the recording cost more than the step (bench/trl_overhead.py).
     """
 
     def __init__(
@@ -110,6 +115,7 @@ class RerunRecorder(BaseObserver):
         points_batch_secs: float = 0.5,
         scalars_batch_secs: float = 5.0,
         live_sink: Callable[[], Sink] | None = None,
+        epoch_flush_secs: float = 0.0,
     ) -> None:
         self.rrd_path = rrd_path
         self.live = live
@@ -118,6 +124,10 @@ class RerunRecorder(BaseObserver):
         # per epoch (or every few seconds) rather than per 0.25 s keeps a 1M-step file small
         # (docs/benchmarks.md, "Recording size"). Points go out more often, for the live view.
         self.live_sink = live_sink
+        self.epoch_flush_secs = epoch_flush_secs
+        self._flushed_at = -math.inf
+        self._pending_epochs: list[tuple[RolloutRecord, int]] = []
+        """Epochs (with their first snapshot's update) not sent yet: :attr:`epoch_flush_secs`."""
         self.streams: RecordingStreams | None = None
         self._info: RunInfo | None = None
         self._points: PointsSender | None = None
@@ -221,6 +231,7 @@ class RerunRecorder(BaseObserver):
     def _flush_snapshots(self) -> None:
         self._flush_points()
         self._flush_scalars()
+        self._send_pending_epochs()
 
     def _flush_points(self) -> None:
         records = self._pending_points.take()
@@ -253,17 +264,22 @@ class RerunRecorder(BaseObserver):
 
     @watched
     def on_epoch(self, record: RolloutRecord) -> None:
-        self._flush_snapshots()
+        due = time.monotonic() - self._flushed_at >= self.epoch_flush_secs
+        if due:
+            self._flush_snapshots()
         if self.recording is None:
             return
         self._last_epoch = record.epoch
+        first_update = self._epoch_first_update.pop(record.epoch, self._last_update)
+        if not due:  # sent with the next flush, as columns
+            self._pending_epochs.append((record, first_update))
+            return
+        self._send_pending_epochs()
         values = epoch_scalars(record)
         if not self.budget.epochs.keeps(record.epoch):
             # Replay draws the last kept cloud at this epoch: the plane says so (the file only;
             # the live view got this epoch's own cloud, subsampled).
-            update = self._epoch_first_update.get(record.epoch, self._last_update)
-            log_kept_elsewhere(self.recording, record, update, self.budget.epochs)
-        self._epoch_first_update.pop(record.epoch, None)
+            log_kept_elsewhere(self.recording, record, first_update, self.budget.epochs)
         for stream in self._streams():
             set_snapshot_time(
                 stream, update=self._last_update, epoch=record.epoch, iteration=0, env_steps=record.env_steps
@@ -272,7 +288,14 @@ class RerunRecorder(BaseObserver):
                 stream.log(f"epoch/{name}", rr.Scalars([float(value)]))
         assert self.streams is not None
         self.streams.flush_file()  # the file holds every finished epoch, whatever happens next
+        self._flushed_at = time.monotonic()
         self._flush_live()
+
+    def _send_pending_epochs(self) -> None:
+        """The epochs held back since the last flush (:attr:`epoch_flush_secs`), as columns."""
+        pending, self._pending_epochs = self._pending_epochs, []
+        if pending and self.recording is not None:
+            send_epoch_columns(self._streams(), self.recording, pending, self.budget.epochs)
 
     def _flush_live(self) -> None:
         """Flush the live stream. One that broke (:func:`ppg_viz.rerun.live.flush_live_stream`:

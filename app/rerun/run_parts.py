@@ -88,3 +88,34 @@ def epoch_scalars(record: RolloutRecord) -> dict[str, float]:
         values |= {"return/mean": returns.mean(), "return/min": returns.min(), "return/max": returns.max()}
         values["length"] = record.episode_lengths.mean()
     return {name: float(value) for name, value in values.items() if math.isfinite(value)}
+
+
+def send_epoch_columns(
+    streams: list[Stream], file: Stream, epochs: list[tuple[RolloutRecord, int]], kept: KeepSchedule
+) -> None:
+    """Several epochs' ``epoch/*`` scalars as columns (each at its last snapshot's update), and to
+    the file the label of those whose cloud it keeps none of (at their first snapshot's)."""
+    columns: dict[str, tuple[list[RolloutRecord], list[float]]] = {}
+    for record, _ in epochs:
+        for name, value in epoch_scalars(record).items():
+            records, values = columns.setdefault(f"epoch/{name}", ([], []))
+            records.append(record)
+            values.append(value)
+    for path, (records, values) in columns.items():
+        times = epoch_times([(record, record.last_update) for record in records])
+        for stream in streams:
+            stream.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=values))
+    elsewhere = [(record, update) for record, update in epochs if not kept.keeps(record.epoch)]
+    if elsewhere:
+        texts = [kept_elsewhere_label(record.epoch, kept) for record, _ in elsewhere]
+        file.send_columns("plane/label", indexes=epoch_times(elsewhere), columns=rr.Points2D.columns(**label_points(texts, CLIP_LINE)))
+
+
+def epoch_times(epochs: list[tuple[RolloutRecord, int]]) -> list[rr.TimeColumn]:
+    """The four timelines at each epoch's given update, iteration 0."""
+    return [
+        rr.TimeColumn("update", sequence=[update for _, update in epochs]),
+        rr.TimeColumn("epoch", sequence=[record.epoch for record, _ in epochs]),
+        rr.TimeColumn("iteration", sequence=[0] * len(epochs)),
+        rr.TimeColumn("env_steps", sequence=[record.env_steps for record, _ in epochs]),
+    ]

@@ -19,8 +19,11 @@ What the records hold (docs/recording.md, "A TRL run"):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import queue
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -36,7 +39,6 @@ from ppg_core.records import (
     EventRecord,
     IterationRecord,
     Producer,
-    QueuedObserver,
     RunInfo,
     TokenRolloutRecord,
     frozen_array,
@@ -46,6 +48,7 @@ from ppg_core.settings import Settings
 
 from ..plane_logger.at_exit import close_at_exit, closed
 from ..rerun.recorder import PlaneBudget, RerunRecorder
+from .hook import say
 from .rule import TrlClipRule
 from .snapshot import Sink, TokenSnapshot, TrlRunFacts
 
@@ -94,8 +97,8 @@ class TrlRecording:
             **facts.config,
         }
         self.files = RunFiles.create_folder(out, config, TOKEN_TABLE)
-        # Behind a queue, as the trainer's: the sink runs on the training thread, the I/O on the recorder's.
-        self.recorder = QueuedObserver(RerunRecorder(out / "run.rrd", budget=PlaneBudget(max_points=facts.max_points)))
+        # Its own thread takes the snapshots (_work): the training thread only hands them over.
+        self.recorder = RerunRecorder(out / "run.rrd", budget=PlaneBudget(max_points=facts.max_points), epoch_flush_secs=2.0)
         self.recorder.on_run_start(
             RunInfo(
                 config=config, producer=self.producer, env_id=facts.library, start_epoch=0, run_dir=str(out),
@@ -110,9 +113,31 @@ class TrlRecording:
         self._said: set[str] = set()
         self._started = time.monotonic()
         self.closed = False
+        self.failed = False
+        """A snapshot could not be recorded (said in one line): the rest are not."""
+        self._queue: queue.SimpleQueue[TokenSnapshot | None] = queue.SimpleQueue()
+        self._worker = threading.Thread(target=self._work, name="trl-recording", daemon=True)
+        self._worker.start()
         close_at_exit(self)
 
     def __call__(self, snapshot: TokenSnapshot) -> None:
+        """Take a snapshot (on the training thread): it is recorded on the recording's own thread."""
+        if not self.failed:
+            self._queue.put(snapshot)
+
+    def _work(self) -> None:
+        """The recording's thread: each snapshot into the files and the recorder, in order; a
+        failure (a full disk) stops the recording with one line, never the training."""
+        while (snapshot := self._queue.get()) is not None:
+            if self.failed:
+                continue
+            try:
+                self._take(snapshot)
+            except Exception as error:
+                self.failed = True
+                say(f"recording stopped: {error}; training goes on, {self.files.run_dir} keeps what came before")
+
+    def _take(self, snapshot: TokenSnapshot) -> None:
         if self._batch and snapshot.generation != self._batch[-1].generation:
             self._end_generation()
         self._batch.append(snapshot)
@@ -203,8 +228,11 @@ class TrlRecording:
             return
         self.closed = True
         closed(self)
-        if self._batch:
-            self._end_generation()
+        self._queue.put(None)
+        self._worker.join()
+        if self._batch and not self.failed:
+            with contextlib.suppress(RunFolderError):  # said already, if it was
+                self._end_generation()
         self.recorder.on_run_end()
 
 

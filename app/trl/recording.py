@@ -110,7 +110,8 @@ class TrlRecording:
         self._batch: list[TokenSnapshot] = []
         self._rewards: dict[int, tuple[float, int]] = {}
         """The current generation's completions seen: reward and length, by completion number."""
-        self._said: set[str] = set()
+        self._said_on_policy = False
+        """The subsample is said on the plane (:func:`plane_note`), rank-0 recording on stderr by watch()."""
         self._started = time.monotonic()
         self.closed = False
         self.failed = False
@@ -147,9 +148,9 @@ class TrlRecording:
         ):  # fmt: skip
             self._rewards[completion] = (reward, length)
         self.completions = max(self.completions, int(snapshot.completion_index.max(initial=-1)) + 1)
-        if snapshot.message and snapshot.message not in self._said:  # the whole text, once: run/events
-            self._said.add(snapshot.message)
-            self._event(snapshot, "on_policy" if snapshot.on_policy else "health", snapshot.message)
+        if snapshot.on_policy and not self._said_on_policy:  # why, and how to get off it: once, in run/events
+            self._said_on_policy = True
+            self._event(snapshot, "on_policy", snapshot.message)
         self.recorder.on_iteration(self._record(snapshot))
 
     def _record(self, snapshot: TokenSnapshot) -> IterationRecord:

@@ -57,10 +57,11 @@ Say = Callable[[EventKind, str], None]
 """Where a recovery is reported: the run's events (``Trainer.note``)."""
 
 
-QUIET_RERUN_LOGS = "warn,re_grpc_client=off,re_sdk::recording_stream=off,re_log_encoding=off"
+QUIET_RERUN_LOGS = "warn,re_grpc_client=off,re_sdk::recording_stream=off,re_log_encoding=off,re_sdk::log_sink=error"
 """rerun's Rust log filter for a training run: rerun logs a broken live stream, and a file it
-cannot write, as ERROR lines on stderr, when it breaks and again when the stream is dropped,
-and ppg-viz says each once itself (:mod:`ppg_viz.rerun.streams`)."""
+cannot write, as ERROR lines on stderr, when it breaks and again when the stream is dropped
+(and, for a file it could not open, a WARN that it drops what it buffered for it), and ppg-viz
+says each once itself (:mod:`ppg_viz.rerun.streams`)."""
 
 
 def quiet_rerun_logs() -> None:

@@ -1,4 +1,4 @@
-"""TRL's GRPOTrainer (and RLOOTrainer) in the advantage-policy plane, in one line (docs/trl_draft.md)::
+"""TRL's GRPOTrainer (and RLOOTrainer) in the advantage-policy plane, in one line (docs/integrations.md)::
 
     import ppg_viz.trl
 
@@ -34,9 +34,9 @@ weights with and without it (tests/test_trl.py). Bad input costs one line on std
 (``ppg-viz: ...``) and training goes on unrecorded.
 The package: :mod:`.rule` (TRL's clip rule and the pure tensor functions), :mod:`.snapshot` (what a
 sink gets), :mod:`.hook` (the wrapping, :class:`TrlWatch`), :mod:`.capture` (a snapshot from the
-loss's tensors) and :mod:`.recording` (the default sink). Importing it loads torch and numpy; trl
-and transformers load inside :func:`watch` only, and the default sink's recorder (rerun) only when
-:func:`watch` makes it.
+loss's tensors), :mod:`.process` (the default sink, a recording process of its own) and
+:mod:`.recording` (what that process writes). Importing it loads torch and numpy; trl and
+transformers load inside :func:`watch` only; rerun loads in the recording process only.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+from .capture import tokenizer_of
 from .hook import _METHODS, TESTED_TRL, PlaneWatchError, TrlWatch, _facts, _rule, _signature_problem, say
 from .rule import (
     MIN_CLIP_LOSSES,
@@ -64,7 +65,7 @@ from .snapshot import DEFAULT_MAX_POINTS, ON_POLICY_MESSAGE, ROW_KEY, Sink, Toke
 from .snapshot import RLOO_ON_POLICY_MESSAGE as RLOO_ON_POLICY_MESSAGE  # re-exported beside ON_POLICY_MESSAGE
 
 if TYPE_CHECKING:
-    from .recording import recording_sink
+    from .process import recording_sink
 
 
 def watch(
@@ -87,7 +88,7 @@ def watch(
             tensors' device before the one copy off it); the counts and entropies cover every token.
             10^4..10^5 keeps a live view responsive; a step of 10^6 tokens is then subsampled.
         sink: receives each snapshot, on the training thread (keep it quick); default
-            :func:`recording_sink`.
+            :func:`recording_sink`, which records in a process of its own (:mod:`.process`).
 
     Returns:
         The hook (``active`` while it records), or None where nothing could be wrapped; then one
@@ -137,12 +138,9 @@ def watch(
     rule = _rule(trainer, kind)
     facts = _facts(trainer, kind, rule, max_points)
     if sink is None:
-        from ..rerun.live import quiet_rerun_logs
+        from .process import recording_sink
 
-        quiet_rerun_logs()  # before rerun loads
-        from .recording import recording_sink  # the recorder loads rerun: here, not on import
-
-        sink = recording_sink(Path(out), facts)
+        sink = recording_sink(Path(out), facts, tokenizer_of(trainer))
     hook = TrlWatch(trainer, sink=sink, max_points=max_points, kind=kind, facts=facts)
     hook.wrap()
 
@@ -157,9 +155,9 @@ def watch(
 
 
 def __getattr__(name: str) -> Any:
-    """``ppg_viz.trl.recording_sink`` as before the split, loaded (with rerun) on first use."""
+    """``ppg_viz.trl.recording_sink``, loaded on first use."""
     if name == "recording_sink":
-        from .recording import recording_sink
+        from .process import recording_sink
 
         return recording_sink
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,18 +1,26 @@
 """One :class:`~.snapshot.TokenSnapshot` from the tensors one ``_compute_loss`` call saw: the hook's heavy part.
 
-The hook (:mod:`.hook`) wraps TRL's methods and keeps the generation batches' facts; what it
-captured goes through here in two steps, each readable on its own: :func:`host_points` does the
-tensor work on the tensors' device (TRL's rule, the counts, the even subsample) and the one copy
-off it; :func:`snapshot_of` turns those host arrays, with the rows' generation facts, into the
-snapshot a sink gets. Neither wraps, stops or keeps anything: errors go up to the hook, which
-says them in one line and lets training go on.
+The hook (:mod:`.hook`) wraps TRL's methods and keeps the generation batches' facts; what one
+loss call read becomes a :class:`LossCall`, finished into a snapshot by :func:`finish`, in two
+steps, each readable on its own: :func:`host_points` does the tensor work (TRL's rule, the
+counts, the even subsample) on the tensors' device and makes the one copy off it;
+:func:`snapshot_of` turns those host arrays, with the rows' generation facts, into the snapshot.
+
+Where the loss's tensors are on the CPU and a micro-batch fits the budget, the call carries the
+tensors themselves (:class:`LossTensors`, numpy) and :func:`finish` runs where the sink wants it:
+the default sink's recording process (:mod:`.process`), off the training thread's interpreter.
+Elsewhere (a GPU, a micro-batch over the budget) :func:`host_points` runs in the hook, on the
+device. The same functions run either way, on the same values, so the snapshot is the same.
+Nothing here wraps, stops or keeps anything: errors go up to the caller, which says them in one
+line and lets training go on.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 import numpy as np
 import torch
@@ -46,6 +54,78 @@ class Generation:
     group_index: np.ndarray
 
 
+ROW_STRIDE: Final = 1 << 32
+"""A row number (:data:`~.snapshot.ROW_KEY`) is ``generation * ROW_STRIDE + local row``."""
+
+
+class PlaneWatchError(Exception):
+    """Bad input for the hook: said in one line, and training goes on unrecorded."""
+
+
+_HOST_DTYPES: Final = frozenset({torch.float16, torch.float32, torch.float64, torch.int32, torch.int64, torch.bool})
+"""Tensor dtypes numpy holds as they are (bfloat16 has no numpy twin: such a call is reduced in the hook)."""
+
+
+@dataclass(frozen=True)
+class LossTensors:
+    """What one ``_compute_loss`` call read, by name: torch tensors, or their numpy twins on the host.
+
+    ``[B, T]`` per token (``per_token_logps``, ``entropies``, ``completion_ids``,
+    ``completion_mask``, ``old_per_token_logps``, ``tool_mask``); ``advantages`` ``[B]`` or
+    ``[B, T]``; ``old_logps`` ``[B]`` (RLOO); ``row_keys`` ``[B]`` (:data:`~.snapshot.ROW_KEY`).
+    """
+
+    per_token_logps: Any
+    entropies: Any
+    completion_ids: Any
+    completion_mask: Any
+    advantages: Any
+    row_keys: Any
+    old_per_token_logps: Any = None
+    tool_mask: Any = None
+    old_logps: Any = None
+
+    @classmethod
+    def of(cls, inputs: Mapping[str, Any], per_token_logps: torch.Tensor, entropies: torch.Tensor) -> LossTensors:
+        """The tensors of the loss's ``inputs`` and of its ``_get_per_token_logps_and_entropies`` call."""
+        return cls(
+            per_token_logps=per_token_logps.detach(),
+            entropies=entropies.detach(),
+            completion_ids=inputs["completion_ids"],
+            completion_mask=inputs["completion_mask"],
+            advantages=inputs["advantages"],
+            row_keys=inputs[ROW_KEY],
+            old_per_token_logps=inputs.get("old_per_token_logps"),
+            tool_mask=inputs.get("tool_mask"),
+            old_logps=inputs.get("old_logps"),
+        )
+
+    def _fields(self) -> dict[str, Any]:
+        return {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
+
+    def on_host(self) -> LossTensors | None:
+        """The numpy views of CPU tensors (no copy: pickling the call copies them), or None where a
+        tensor is on another device or of a dtype numpy lacks: then the hook reduces on the device."""
+        tensors = [value for value in self._fields().values() if value is not None]
+        if any(value.device.type != "cpu" or value.dtype not in _HOST_DTYPES for value in tensors):
+            return None
+        return LossTensors(**{name: None if value is None else value.numpy() for name, value in self._fields().items()})
+
+    def as_torch(self) -> LossTensors:
+        """Torch tensors again (:func:`torch.from_numpy` of the host arrays; tensors stay as they are)."""
+        return LossTensors(
+            **{
+                name: torch.from_numpy(value) if isinstance(value, np.ndarray) else value
+                for name, value in self._fields().items()
+            }
+        )
+
+    @property
+    def slots(self) -> int:
+        """``B * T``: at most this many points (tokens under the mask, or completions)."""
+        return int(np.prod(self.completion_mask.shape))
+
+
 @dataclass(frozen=True)
 class HostPoints:
     """One ``_compute_loss`` call's points off the device (:func:`host_points`), from its one copy."""
@@ -72,14 +152,12 @@ class HostPoints:
 
 
 def host_points(
-    trainer: Any,
-    inputs: Mapping[str, Any],
-    per_token_logps: torch.Tensor,
-    entropies: torch.Tensor,
+    tensors: LossTensors,
     *,
     kind: Literal["grpo", "rloo"],
     rule: TrlClipRule,
     max_points: int,
+    rloo_on_policy: bool = False,
 ) -> HostPoints:
     """TRL's rule on the loss's own tensors, on their device, then the one copy off it.
 
@@ -88,32 +166,27 @@ def host_points(
     subsample of ``max_points``, drawn on the device, so a step of 10^6 tokens copies only those.
 
     Args:
-        trainer: read for RLOO's on-policy case only (its ``args`` and ``num_iterations``).
-        inputs: ``_compute_loss``'s inputs, with the row keys (:data:`~.snapshot.ROW_KEY`) the hook added.
-        per_token_logps: ``[B, T]`` as ``_get_per_token_logps_and_entropies`` gave them to the loss.
-        entropies: ``[B, T]``, from the same call.
+        tensors: the call's tensors (:meth:`LossTensors.of`), torch tensors on their device.
+        rloo_on_policy: RLOOTrainer's pi_old is pi_theta (its ``num_iterations`` and steps; the hook knows).
     """
-    completion_ids, completion_mask = inputs["completion_ids"], inputs["completion_mask"]
-    advantages = inputs["advantages"]
+    completion_ids, completion_mask = tensors.completion_ids, tensors.completion_mask
+    advantages, per_token_logps, entropies = tensors.advantages, tensors.per_token_logps, tensors.entropies
     on_policy: bool
     if kind == "grpo":
-        mask = loss_mask(completion_mask, inputs.get("tool_mask"))
+        mask = loss_mask(completion_mask, tensors.tool_mask)
         if advantages.dim() == 1:
             advantages = advantages.unsqueeze(1)
-        old = inputs.get("old_per_token_logps")
+        old = tensors.old_per_token_logps
         on_policy = old is None
         log_ratio = token_log_ratio(per_token_logps, old)
         log_weights = importance_log_weights(log_ratio, mask, rule.importance_sampling_level)
         level: Level = rule.importance_sampling_level
     else:
         mask = completion_mask
-        log_weights = rloo_log_ratio(per_token_logps, completion_mask, inputs["old_logps"])
+        log_weights = rloo_log_ratio(per_token_logps, completion_mask, tensors.old_logps)
         log_ratio = log_weights
         level = "sequence"
-        args = trainer.args
-        on_policy = trainer.num_iterations == 1 and (
-            args.gradient_accumulation_steps % (args.steps_per_generation * trainer.num_iterations) == 0
-        )
+        on_policy = rloo_on_policy
     flags = clip_flags(advantages, log_weights, rule)
     classes = point_classes(advantages, log_weights, flags)
     stats = trl_masked_means(flags, mask if kind == "grpo" else None)
@@ -150,7 +223,7 @@ def host_points(
         point_entropy = token_entropy[rows]
         point_token = torch.full_like(rows, -1)
         point_position = torch.full_like(rows, -1)
-    row_keys = inputs[ROW_KEY][rows]
+    row_keys = tensors.row_keys[rows]
     # Rows 0-2 float (A, d, entropy), rows 3-8 integer (class, two-sided, token, position, length, row key):
     # two stacks and two conversions, not nine.
     floats = torch.stack([point_a.float(), point_d.float(), point_entropy.float()])
@@ -181,22 +254,25 @@ def host_points(
     )
 
 
+def tokenizer_of(trainer: Any) -> Any:
+    """The trainer's tokenizer: its ``processing_class``, or a processor's ``tokenizer``; None without one."""
+    processing = getattr(trainer, "processing_class", None)
+    return getattr(processing, "tokenizer", processing)
+
+
 class TokenTexts:
-    """The tokens' texts by the trainer's tokenizer, each vocabulary id decoded once: a lookup table
+    """The tokens' texts by the run's tokenizer, each vocabulary id decoded once: a lookup table
     grown on demand, so a snapshot of 10^4 tokens costs a table lookup, not 10^4 decodes."""
 
-    def __init__(self, trainer: Any) -> None:
-        self.trainer = trainer
+    def __init__(self, tokenizer: Any) -> None:
+        self.tokenizer = tokenizer
+        """:func:`tokenizer_of` the trainer; None: a token's text is its id."""
         self._table: np.ndarray = np.empty(0, dtype=object)
         self._known: np.ndarray = np.zeros(0, dtype=bool)
 
-    def _tokenizer(self) -> Any:
-        processing = getattr(self.trainer, "processing_class", None)
-        return getattr(processing, "tokenizer", processing)
-
     def decode(self, ids: list[int]) -> str:
-        """A completion's text (its ids joined by spaces when the trainer has no tokenizer)."""
-        tokenizer = self._tokenizer()
+        """A completion's text (its ids joined by spaces when the run has no tokenizer)."""
+        tokenizer = self.tokenizer
         return str(tokenizer.decode(ids)) if tokenizer is not None else " ".join(map(str, ids))
 
     def tokens(self, ids: np.ndarray) -> np.ndarray:
@@ -211,38 +287,68 @@ class TokenTexts:
         missing = ids[~self._known[ids]]
         if len(missing):
             unique = np.unique(missing).tolist()
-            tokenizer = self._tokenizer()
+            tokenizer = self.tokenizer
             decoded = tokenizer.batch_decode([[i] for i in unique]) if tokenizer is not None else unique
             self._table[unique] = [str(text) for text in decoded]
             self._known[unique] = True
         return self._table[ids].astype(str)
 
 
+@dataclass(frozen=True)
+class LossCall:
+    """One ``_compute_loss`` call as the hook hands it on, for :func:`finish` to make a snapshot of:
+    its points (reduced on the device, or the loss's host tensors still to reduce) and what the
+    hook knew when the call returned. Plain numpy and numbers: it pickles."""
+
+    points: HostPoints | LossTensors
+    generation: Generation | None
+    """The generation batch the first row comes from (:func:`finish` checks that every row does)."""
+    kind: Literal["grpo", "rloo"]
+    rule: TrlClipRule
+    max_points: int
+    rloo_on_policy: bool
+    step: int
+    """The optimizer step the micro-batch's gradient goes into (``state.global_step + 1``)."""
+    micro_step: int
+    iteration: int
+    latest_generation: int
+    """The generation the snapshot names when it has no rows."""
+    rank: int
+    world_size: int
+    trl_logged: Mapping[str, float]
+    """TRL's own metric values appended by the same ``_compute_loss`` call."""
+
+
+def finish(call: LossCall, texts: TokenTexts) -> TokenSnapshot:
+    """The snapshot of one loss call: :func:`host_points` where the call carries host tensors, then
+    :func:`snapshot_of` with its rows' generation facts (the same values wherever it runs)."""
+    if isinstance(call.points, HostPoints):
+        host = call.points
+    else:
+        host = host_points(
+            call.points.as_torch(), kind=call.kind, rule=call.rule, max_points=call.max_points,
+            rloo_on_policy=call.rloo_on_policy,
+        )  # fmt: skip
+    keys = host.row_keys
+    generation_index, local_rows = keys // ROW_STRIDE, keys % ROW_STRIDE
+    generation = call.generation
+    if len(keys) and (generation is None or np.any(generation_index != generation.index)):
+        raise PlaneWatchError("the inputs' rows come from a generation batch the hook did not see")
+    return snapshot_of(call, host, generation=generation if len(keys) else None, local_rows=local_rows, texts=texts)
+
+
 def snapshot_of(
-    trainer: Any,
-    host: HostPoints,
-    *,
-    kind: Literal["grpo", "rloo"],
-    rule: TrlClipRule,
-    rank: int,
-    world_size: int,
-    generation: Generation | None,
-    local_rows: np.ndarray,
-    latest_generation: int,
-    texts: TokenTexts,
-    trl_logged: Mapping[str, float],
+    call: LossCall, host: HostPoints, *, generation: Generation | None, local_rows: np.ndarray, texts: TokenTexts
 ) -> TokenSnapshot:
     """The snapshot a sink gets, from :func:`host_points`'s arrays and the rows' generation facts.
 
     Args:
-        trainer: read for the step, the micro-step and the iteration (``state``, ``_step``, ``args``).
-        generation: the generation batch the rows come from (the hook checked they all do); None for no rows.
+        call: the loss call (its step, micro-step, iteration, rule, TRL's logged values).
+        generation: the generation batch the rows come from (checked by :func:`finish`); None for no rows.
         local_rows: ``[K]`` each point's row in that batch.
-        latest_generation: the generation the snapshot names when it has no rows.
         texts: the run's token texts, grown across snapshots.
-        trl_logged: TRL's own metric values appended by the same ``_compute_loss`` call.
     """
-    arrays, level, per_class = host.arrays, host.level, host.per_class
+    arrays, level, per_class, rule = host.arrays, host.level, host.per_class, call.rule
     kept = arrays.shape[1]
     token_ids = arrays[5].astype(np.int64)
     if level == "token":
@@ -264,16 +370,16 @@ def snapshot_of(
     )
     empty = np.zeros(0, dtype=np.int64)
     return TokenSnapshot(
-        step=int(trainer.state.global_step) + 1,
-        micro_step=int(getattr(trainer, "_step", 0)),
-        iteration=_iteration(trainer),
-        generation=int(generation.index) if generation is not None else latest_generation,
+        step=call.step,
+        micro_step=call.micro_step,
+        iteration=call.iteration,
+        generation=int(generation.index) if generation is not None else call.latest_generation,
         level=level,
         rule=rule,
         on_policy=host.on_policy,
-        message=_message(kind, host.on_policy, host.total, kept, level, world_size),
-        rank=rank,
-        world_size=world_size,
+        message=_message(call.kind, host.on_policy, host.total, kept, level, call.world_size),
+        rank=call.rank,
+        world_size=call.world_size,
         total_points=host.total,
         advantages=frozen_array(arrays[0].astype(np.float32)),
         log_ratio=frozen_array(arrays[1].astype(np.float32)),
@@ -293,15 +399,8 @@ def snapshot_of(
         class_entropy={
             c: float(per_class[2][c] / per_class[1][c]) for c in range(per_class.shape[1]) if per_class[1][c] > 0
         },
-        trl_logged=trl_logged,
+        trl_logged=call.trl_logged,
     )
-
-
-def _iteration(trainer: Any) -> int:
-    """Which of ``num_iterations`` passes over the generation batch this micro-step is (GRPO's mu)."""
-    args = trainer.args
-    generate_every = args.steps_per_generation * trainer.num_iterations
-    return int(getattr(trainer, "_step", 0) % generate_every) // int(args.steps_per_generation)
 
 
 def _message(

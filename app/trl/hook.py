@@ -1,5 +1,7 @@
 """The hook on one TRL trainer: :class:`TrlWatch` wraps methods of the trainer instance, keeps each
-generation batch's facts by row, and hands one snapshot per ``_compute_loss`` call to the sink.
+generation batch's facts by row, and hands each ``_compute_loss`` call to the sink: as a
+:class:`~.capture.LossCall` to a sink that finishes calls itself (``take_call``: the default
+sink's recording process), as a finished :class:`~.snapshot.TokenSnapshot` to any other.
 
 What the wrapped calls capture becomes a snapshot in :mod:`.capture`; this module keeps the
 wrapping, the bookkeeping and the rule that the hook never stops training (bad input is one
@@ -18,19 +20,23 @@ from typing import Any, Final, Literal
 import numpy as np
 import torch
 
-from .capture import Generation, TokenTexts, host_points, snapshot_of
+from .capture import (
+    ROW_STRIDE,
+    Generation,
+    HostPoints,
+    LossCall,
+    LossTensors,
+    PlaneWatchError,
+    TokenTexts,
+    finish,
+    host_points,
+    tokenizer_of,
+)
 from .rule import TrlClipRule
 from .snapshot import ROW_KEY, Sink, TrlRunFacts
 
 TESTED_TRL: Final = "1.20.0"
 """The TRL version whose ``_compute_loss`` this module mirrors (tests/test_trl.py)."""
-
-_ROW_STRIDE: Final = 1 << 32
-"""A row number is ``generation * _ROW_STRIDE + local row``."""
-
-
-class PlaneWatchError(Exception):
-    """Bad input for the hook: said in one line, and training goes on unrecorded."""
 
 
 def say(message: str) -> None:
@@ -74,7 +80,7 @@ class TrlWatch:
         self._generations: dict[int, Generation] = {}
         self._generation_count = 0
         self._completions_seen = 0
-        self._texts = TokenTexts(trainer)
+        self._texts = TokenTexts(tokenizer_of(trainer))
         accelerator = getattr(trainer, "accelerator", None)
         self.rank = int(getattr(accelerator, "process_index", 0))
         self.world_size = int(getattr(accelerator, "num_processes", 1))
@@ -211,7 +217,7 @@ class TrlWatch:
         self._generation_count += 1
         self._completions_seen += total
         device = output["completion_ids"].device
-        output[ROW_KEY] = torch.arange(local, device=device, dtype=torch.int64) + index * _ROW_STRIDE
+        output[ROW_KEY] = torch.arange(local, device=device, dtype=torch.int64) + index * ROW_STRIDE
 
     # ---- a snapshot -----------------------------------------------------------------------------
 
@@ -237,34 +243,56 @@ class TrlWatch:
         captured: tuple[torch.Tensor, torch.Tensor | None],
         metrics_before: Mapping[str, int],
     ) -> None:
-        """One ``_compute_loss`` call's snapshot (:mod:`.capture`) to the sink; its rows' facts from
-        the generation batch they come from."""
+        """One ``_compute_loss`` call to the sink (:mod:`.capture`): host tensors that fit the budget
+        as they are, to be reduced where the sink finishes them (:class:`~.capture.LossTensors`), the
+        others reduced here, on their device, and copied off once (:func:`~.capture.host_points`)."""
         per_token_logps, entropies = captured
         if entropies is None:
             raise PlaneWatchError("_compute_loss asked for no entropies (compute_entropy=False): another TRL version?")
-        host = host_points(
-            self.trainer, inputs, per_token_logps, entropies, kind=self.kind, rule=self.rule, max_points=self.max_points
-        )
-        keys = host.row_keys
-        generation_index, local_rows = keys // _ROW_STRIDE, keys % _ROW_STRIDE
-        generation = self._generations.get(int(generation_index[0])) if len(keys) else None
-        if len(keys) and (generation is None or np.any(generation_index != generation.index)):
-            raise PlaneWatchError("the inputs' rows come from a generation batch the hook did not see")
-        snapshot = snapshot_of(
-            self.trainer,
-            host,
+        tensors = LossTensors.of(inputs, per_token_logps, entropies)
+        rloo_on_policy = self.kind == "rloo" and self._rloo_on_policy()
+        points: HostPoints | LossTensors | None = tensors.on_host() if tensors.slots <= self.max_points else None
+        if points is None:
+            points = host_points(
+                tensors, kind=self.kind, rule=self.rule, max_points=self.max_points, rloo_on_policy=rloo_on_policy
+            )
+        keys = points.row_keys
+        trainer = self.trainer
+        call = LossCall(
+            points=points,
+            generation=self._generations.get(int(keys[0]) // ROW_STRIDE) if len(keys) else None,
             kind=self.kind,
             rule=self.rule,
+            max_points=self.max_points,
+            rloo_on_policy=rloo_on_policy,
+            step=int(trainer.state.global_step) + 1,
+            micro_step=int(getattr(trainer, "_step", 0)),
+            iteration=self._iteration(),
+            latest_generation=self._generation_count - 1,
             rank=self.rank,
             world_size=self.world_size,
-            generation=generation,
-            local_rows=local_rows,
-            latest_generation=self._generation_count - 1,
-            texts=self._texts,
             trl_logged=self._trl_logged(metrics_before),
         )
         self.snapshots += 1
-        self.sink(snapshot)
+        take_call = getattr(self.sink, "take_call", None)
+        if callable(take_call):  # the sink finishes the call where it records (the default sink's process)
+            take_call(call)
+        else:
+            self.sink(finish(call, self._texts))
+
+    def _iteration(self) -> int:
+        """Which of ``num_iterations`` passes over the generation batch this micro-step is (GRPO's mu)."""
+        trainer, args = self.trainer, self.trainer.args
+        generate_every = args.steps_per_generation * trainer.num_iterations
+        return int(getattr(trainer, "_step", 0) % generate_every) // int(args.steps_per_generation)
+
+    def _rloo_on_policy(self) -> bool:
+        """RLOOTrainer's pi_old is pi_theta: one iteration, and each generation batch within one optimizer step."""
+        trainer, args = self.trainer, self.trainer.args
+        return bool(
+            trainer.num_iterations == 1
+            and args.gradient_accumulation_steps % (args.steps_per_generation * trainer.num_iterations) == 0
+        )
 
 
 # ---- what watch() reads from the trainer --------------------------------------------------------------

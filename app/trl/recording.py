@@ -1,6 +1,8 @@
 """TRL's snapshots as a run of the one run contract: ``config.json``, ``progress.csv`` and
 ``events.jsonl`` through :class:`ppg_core.run_files.RunFiles`, ``run.rrd`` through the
 trainer's own recorder, the run's :class:`ppg_core.records.Producer` said once at its start.
+:func:`create_run_folder` runs at ``watch()``, :class:`TrlRecording` in the recording's own
+process (:mod:`.process`).
 
 What the records hold (docs/recording.md, "A TRL run"):
 
@@ -19,11 +21,8 @@ What the records hold (docs/recording.md, "A TRL run"):
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
-import queue
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -46,11 +45,9 @@ from ppg_core.records import (
 from ppg_core.run_files import RunFiles, RunFolderError
 from ppg_core.settings import Settings
 
-from ..plane_logger.at_exit import close_at_exit, closed
 from ..rerun.recorder import PlaneBudget, RerunRecorder
-from .hook import say
 from .rule import TrlClipRule
-from .snapshot import Sink, TokenSnapshot, TrlRunFacts
+from .snapshot import TokenSnapshot, TrlRunFacts
 
 CLASS_PATHS = {class_id: name.lower().replace(" ", "_") for class_id, name in PointClass.NAMES.items()}
 """``entropy/<class>``'s names: ``q1``, ``q1_clipped``, ..., ``on_axis``."""
@@ -66,39 +63,55 @@ def run_settings(rule: TrlClipRule) -> tuple[str, Settings]:
     return "ratio", Settings(upper=upper, lower=lower, clip_ratio=min(rule.epsilon_low, 0.99), target_kl=None)
 
 
+def run_contract(facts: TrlRunFacts) -> tuple[Producer, Settings, dict[str, Any]]:
+    """The run's producer, plane settings and ``config.json``: what the run folder and run.rrd say once."""
+    rule_name, settings = run_settings(facts.rule)
+    producer = Producer(
+        name="trl",
+        version=facts.versions.get("trl", "unknown"),
+        clip_rule=rule_name,
+        points="tokens",
+        iteration=f"one micro-batch's _compute_loss in {facts.library} (loss {facts.rule.loss_type})",
+        advantage_normalisation="per group of completions of one prompt (TRL's scale_rewards)",
+    )
+    config: dict[str, Any] = {
+        "source": "trl",
+        "source_version": producer.version,
+        "trainer": facts.library,
+        "points": "tokens",
+        "points_meaning": producer.points_meaning,
+        "rule": rule_name,
+        "upper_line": settings.upper,
+        "lower_line": settings.lower,
+        "delta_line": facts.rule.delta_line,
+        "max_points": facts.max_points,
+        "seed": facts.seed,
+        **facts.config,
+    }
+    return producer, settings, config
+
+
+def create_run_folder(out: Path, facts: TrlRunFacts) -> None:
+    """The new run folder with its ``config.json`` and ``progress.csv`` header, at :func:`~ppg_viz.trl.watch`
+    (so a folder that exists or cannot be written is one line there); :class:`TrlRecording` fills it."""
+    if out.exists():
+        raise RunFolderError(f"{out} exists: give a new folder (a run is never overwritten)", errno_code=None)
+    RunFiles.create_folder(out, run_contract(facts)[2], TOKEN_TABLE)
+
+
 class TrlRecording:
-    """The sink of :func:`ppg_viz.trl.watch`: each snapshot into the run folder and ``run.rrd``."""
+    """Snapshots into a run folder :func:`create_run_folder` made: ``progress.csv`` and ``events.jsonl``
+    rows, and ``run.rrd`` through the trainer's recorder. It runs in the recording's own process
+    (:mod:`.process`), one snapshot after another."""
 
     def __init__(self, out: Path, facts: TrlRunFacts) -> None:
-        if out.exists():
-            raise RunFolderError(f"{out} exists: give a new folder (a run is never overwritten)", errno_code=None)
-        rule_name, self.settings = run_settings(facts.rule)
+        self.producer, self.settings, config = run_contract(facts)
         self.rule = facts.rule
-        self.producer = Producer(
-            name="trl",
-            version=facts.versions.get("trl", "unknown"),
-            clip_rule=rule_name,
-            points="tokens",
-            iteration=f"one micro-batch's _compute_loss in {facts.library} (loss {facts.rule.loss_type})",
-            advantage_normalisation="per group of completions of one prompt (TRL's scale_rewards)",
+        self.files = RunFiles(out, TOKEN_TABLE)
+        # Many short generation batches: their epoch scalars flushed at most every 2 s, as columns.
+        self.recorder = RerunRecorder(
+            out / "run.rrd", budget=PlaneBudget(max_points=facts.max_points), epoch_flush_secs=2.0
         )
-        config: dict[str, Any] = {
-            "source": "trl",
-            "source_version": self.producer.version,
-            "trainer": facts.library,
-            "points": "tokens",
-            "points_meaning": self.producer.points_meaning,
-            "rule": rule_name,
-            "upper_line": self.settings.upper,
-            "lower_line": self.settings.lower,
-            "delta_line": facts.rule.delta_line,
-            "max_points": facts.max_points,
-            "seed": facts.seed,
-            **facts.config,
-        }
-        self.files = RunFiles.create_folder(out, config, TOKEN_TABLE)
-        # Its own thread takes the snapshots (_work): the training thread only hands them over.
-        self.recorder = RerunRecorder(out / "run.rrd", budget=PlaneBudget(max_points=facts.max_points), epoch_flush_secs=2.0)
         self.recorder.on_run_start(
             RunInfo(
                 config=config, producer=self.producer, env_id=facts.library, start_epoch=0, run_dir=str(out),
@@ -111,34 +124,12 @@ class TrlRecording:
         self._rewards: dict[int, tuple[float, int]] = {}
         """The current generation's completions seen: reward and length, by completion number."""
         self._said_on_policy = False
-        """The subsample is said on the plane (:func:`plane_note`), rank-0 recording on stderr by watch()."""
+        """The on-policy case goes to run/events once (the plane's label says it on every snapshot)."""
         self._started = time.monotonic()
         self.closed = False
-        self.failed = False
-        """A snapshot could not be recorded (said in one line): the rest are not."""
-        self._queue: queue.SimpleQueue[TokenSnapshot | None] = queue.SimpleQueue()
-        self._worker = threading.Thread(target=self._work, name="trl-recording", daemon=True)
-        self._worker.start()
-        close_at_exit(self)
 
-    def __call__(self, snapshot: TokenSnapshot) -> None:
-        """Take a snapshot (on the training thread): it is recorded on the recording's own thread."""
-        if not self.failed:
-            self._queue.put(snapshot)
-
-    def _work(self) -> None:
-        """The recording's thread: each snapshot into the files and the recorder, in order; a
-        failure (a full disk) stops the recording with one line, never the training."""
-        while (snapshot := self._queue.get()) is not None:
-            if self.failed:
-                continue
-            try:
-                self._take(snapshot)
-            except Exception as error:
-                self.failed = True
-                say(f"recording stopped: {error}; training goes on, {self.files.run_dir} keeps what came before")
-
-    def _take(self, snapshot: TokenSnapshot) -> None:
+    def take(self, snapshot: TokenSnapshot) -> None:
+        """One snapshot: its record to run.rrd; the generation before it ended when this one is another's."""
         if self._batch and snapshot.generation != self._batch[-1].generation:
             self._end_generation()
         self._batch.append(snapshot)
@@ -163,7 +154,9 @@ class TrlRecording:
         else:
             terms = ratio * advantages.double()
         tokens = sum(snapshot.class_tokens.values())
-        entropy_sum = sum(snapshot.class_entropy[key] * snapshot.class_tokens.get(key, 0) for key in snapshot.class_entropy)
+        entropy_sum = sum(
+            snapshot.class_entropy[key] * snapshot.class_tokens.get(key, 0) for key in snapshot.class_entropy
+        )
         statistics = snapshot_statistics(
             advantages=advantages, log_ratio=d, terms=terms, settings=self.settings, kl_exact=math.nan,
             kl_exact_reverse=math.nan, entropy=entropy_sum / tokens if tokens else math.nan,
@@ -223,18 +216,21 @@ class TrlRecording:
         self.files.append_event(event)
         self.recorder.on_event(event)
 
+    def abandon(self) -> None:
+        """After a failed write: run.rrd ended as it is (no more records: the files keep what came before)."""
+        self.closed = True
+        self.recorder.on_run_end()
+
     def close(self) -> None:
-        """The last generation's record, and the file compacted for replay (also at interpreter exit)."""
+        """The last generation's record, and the file compacted for replay."""
         if self.closed:
             return
         self.closed = True
-        closed(self)
-        self._queue.put(None)
-        self._worker.join()
-        if self._batch and not self.failed:
-            with contextlib.suppress(RunFolderError):  # said already, if it was
+        try:
+            if self._batch:
                 self._end_generation()
-        self.recorder.on_run_end()
+        finally:
+            self.recorder.on_run_end()
 
 
 ON_POLICY_NOTE = "on-policy: d = 0 on every token, the clip cannot act"
@@ -301,9 +297,4 @@ def token_scalars(snapshot: TokenSnapshot) -> dict[str, float]:
     return values
 
 
-def recording_sink(out: Path, facts: TrlRunFacts) -> Sink:
-    """The sink :func:`ppg_viz.trl.watch` uses when given none: a run folder at ``out``."""
-    return TrlRecording(Path(out), facts)
-
-
-__all__ = ["TrlRecording", "recording_sink", "run_settings"]
+__all__ = ["TrlRecording", "create_run_folder", "run_contract", "run_settings"]

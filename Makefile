@@ -54,7 +54,8 @@ bench: setup chromium $(RUN)/run.rrd
 	$(BIN)/python bench/page_arrivals.py --rrd $(RUN)/run.rrd
 	$(BIN)/python bench/sb3_overhead.py --steps 20480 --rounds 3
 	$(BIN)/python bench/sb3_overhead.py --modes loss/epoch loss/step rollout/epoch rollout/step --rounds 3
-	$(BIN)/python bench/trl_overhead.py --rounds 5 --steps 8
+	$(BIN)/python bench/trl_overhead.py --models tiny --rounds 20 --steps 24
+	$(BIN)/python bench/trl_overhead.py --models 10m --rounds 3 --steps 12
 	$(BIN)/python bench/whatif.py
 	$(BIN)/python bench/whatif.py --env AntBulletEnv-v0
 	$(BIN)/python bench/lab_latency.py --run-dir $(RUN) --rrd $(RUN)/run.rrd

@@ -2,17 +2,22 @@
 it, same seed, arms alternated in one run, on a tiny Qwen2 and on one of about 10M parameters.
 
 Each arm builds a fresh model from a config (no hub), a word-level tokenizer built in code and a
-GRPOTrainer (dapo loss, num_iterations=2, so half the steps are off-policy), and trains
-``steps`` optimizer steps. A step's time is TRL's own ``step_time`` (generation, scoring, the
-loss and its backward: the hook runs inside it); the first step of each arm is left out
-(warm-up), the rest pooled over rounds and their median compared. The watched arm records as a
-user's one line does (``watch(trainer, out)``: the run folder and run.rrd, every snapshot's
-points up to ``max_points``). Torch uses one thread. Beside the
-step times it prints the hook's own seconds per step (``TrlWatch.busy_secs``): on a shared
-machine a difference of two noisy step times says less than that.
+GRPOTrainer (dapo loss, num_iterations=2: every other step generates, and the steps between reuse
+the batch off-policy), and trains ``steps`` optimizer steps. A step's time is TRL's own
+``step_time`` (generation, scoring, the loss and its backward: the hook runs inside it); the
+first ``warmup`` steps of each arm are left out. The watched arm records as a user's one line
+does (``watch(trainer, out)``: the run folder, run.rrd, every snapshot's points up to
+``max_points``, the recording in its own process). Torch uses one thread.
 
-    python bench/trl_overhead.py                       # both models, 3 rounds
-    python bench/trl_overhead.py --models tiny --rounds 5 --steps 12
+A round runs both arms back to back (their order alternates); its ratio is the watched arm's
+seconds over the plain arm's, summed over the same steps (training is bit-identical with and
+without the plane, so step i does the same work in both). The table prints the median over
+rounds, and the same for the steps that do not generate, the shortest, where a fixed cost
+weighs most. Beside them, the hook's own seconds per step on the training thread
+(``TrlWatch.busy_secs``).
+
+    python bench/trl_overhead.py                       # both models, 5 rounds
+    python bench/trl_overhead.py --models tiny --rounds 9 --steps 24
 """
 
 from __future__ import annotations
@@ -39,9 +44,11 @@ Size = Literal["tiny", "10m"]
 class Args:
     models: tuple[Size, ...] = ("tiny", "10m")
     """tiny: hidden 16, 2 layers, 11 words (~5k parameters); 10m: hidden 256, 8 layers, 4096 words."""
-    rounds: int = 3
-    steps: int = 8
-    """Optimizer steps per arm (the first is warm-up)."""
+    rounds: int = 5
+    steps: int = 16
+    """Optimizer steps per arm, warm-up included."""
+    warmup: int = 2
+    """Steps left out at each arm's start (the first generation, the recording process's start)."""
     max_points: int = 20_000
     seed: int = 0
 
@@ -121,9 +128,9 @@ def build(shape: Shape, seed: int, folder: Path) -> Any:
     )
 
 
-def time_arm(args: Args, size: Size, watched: bool, folder: Path) -> tuple[list[float], int, int, float]:
-    """Step times after the first, the model's parameter count, the tokens the loss saw per step, and
-    the hook's own seconds per step (``TrlWatch.busy_secs``, steadier than a difference of step times)."""
+def time_arm(args: Args, size: Size, watched: bool, folder: Path) -> tuple[list[float], list[bool], int, int, float]:
+    """Step times after the warm-up, which of them generated, the model's parameter count, the
+    tokens the loss saw per step, and the hook's own seconds per step (``TrlWatch.busy_secs``)."""
     from ppg_viz import trl as plane_trl
 
     arm = folder / f"{size}-{watched}-{time.monotonic_ns()}"
@@ -138,10 +145,13 @@ def time_arm(args: Args, size: Size, watched: bool, folder: Path) -> tuple[list[
     if watched:
         with open(arm / "run" / "progress.csv", newline="") as handle:
             tokens = [int(row["tokens"]) for row in csv.DictReader(handle)]
-    times = [entry["step_time"] for entry in trainer.state.log_history if "step_time" in entry]
+    logged = [entry for entry in trainer.state.log_history if "step_time" in entry]
+    times = [entry["step_time"] for entry in logged]
+    generated = ["num_tokens" in entry for entry in logged]  # TRL logs its generation metrics on those steps
     parameters = sum(parameter.numel() for parameter in trainer.model.parameters())
     busy = hook.busy_secs / args.steps if hook is not None else 0.0
-    return times[1:], parameters, sum(tokens) // args.steps if tokens else 0, busy
+    skip = args.warmup
+    return times[skip:], generated[skip:], parameters, sum(tokens) // args.steps if tokens else 0, busy
 
 
 def main(args: Args) -> None:
@@ -150,26 +160,34 @@ def main(args: Args) -> None:
     torch.set_num_threads(1)
     print(
         f"{'model':>6} {'params':>10} {'tokens/step':>11} {'plain s/step':>13} {'watched s/step':>15} {'ratio':>7} "
-        f"{'hook s/step':>12} {'hook/plain':>10}"
+        f"{'reuse-step ratio':>16} {'hook s/step':>12} {'hook/plain':>10}"
     )
     with tempfile.TemporaryDirectory() as temporary:
         folder = Path(temporary)
         for size in args.models:
-            secs: dict[bool, list[float]] = {False: [], True: []}
-            parameters, tokens, busy = 0, 0, []
+            ratios, reuse_ratios, plain_means, watched_means, busy = [], [], [], [], []
+            parameters, tokens = 0, 0
             for round_index in range(args.rounds):
                 order = (False, True) if round_index % 2 == 0 else (True, False)
+                arms = {}
                 for watched in order:
-                    times, parameters, seen, hook_secs = time_arm(args, size, watched, folder)
-                    secs[watched].extend(times)
+                    times, generated, parameters, seen, hook_secs = time_arm(args, size, watched, folder)
+                    arms[watched] = (times, generated)
                     tokens = max(tokens, seen)
                     if watched:
                         busy.append(hook_secs)
-            plain, watched = statistics.median(secs[False]), statistics.median(secs[True])
-            hook = statistics.median(busy)
+                (plain, generated), (watched_times, _) = arms[False], arms[True]
+                steps = min(len(plain), len(watched_times))
+                reuse = [i for i in range(steps) if not generated[i]]
+                ratios.append(sum(watched_times[:steps]) / sum(plain[:steps]))
+                reuse_ratios.append(sum(watched_times[i] for i in reuse) / sum(plain[i] for i in reuse))
+                plain_means.append(sum(plain[:steps]) / steps)
+                watched_means.append(sum(watched_times[:steps]) / steps)
+            plain_step, hook = statistics.median(plain_means), statistics.median(busy)
             print(
-                f"{size:>6} {parameters:>10,} {tokens:>11} {plain:>13.4f} {watched:>15.4f} {watched / plain:>7.3f} "
-                f"{hook:>12.5f} {hook / plain:>10.3f}"
+                f"{size:>6} {parameters:>10,} {tokens:>11} {plain_step:>13.4f} {statistics.median(watched_means):>15.4f} "
+                f"{statistics.median(ratios):>7.3f} {statistics.median(reuse_ratios):>16.3f} {hook:>12.5f} "
+                f"{hook / plain_step:>10.3f}"
             )
 
 

@@ -279,6 +279,7 @@ EventKind = Literal[
     "robot_clip_cut",
     "health",
     "on_policy",
+    "rank_zero",
 ]
 
 

@@ -113,3 +113,37 @@ def test_a_recording_that_cannot_write_is_one_line_and_training_goes_on(
     lines = [line for line in err.splitlines() if line.startswith("ppg-viz:")]
     assert len(lines) == 1 and "recording stopped" in lines[0] and "training goes on" in lines[0], lines
     assert "WARN" not in err and "Traceback" not in err, err[-2000:]
+
+
+def test_two_processes_record_rank_zeros_tokens_and_say_so(tmp_path: Path) -> None:
+    """``torch.distributed.run`` with 2 CPU processes (gloo): rank 0 records, the label and the events
+    say whose tokens the plane draws, TRL's logged ratios (over both ranks) are kept beside them."""
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",  # a free port of its own
+        "--nproc_per_node",
+        "2",
+        str(SCRIPT),
+        str(tmp_path / "run"),
+        "end",
+        "4",
+    ]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "ppg-viz: recording rank 0's tokens of 2 processes" in result.stderr
+    events = (tmp_path / "run" / "events.jsonl").read_text()
+    assert '"kind": "rank_zero"' in events and "reduced over every rank" in events
+    run = read_run(tmp_path / "run" / "run.rrd")
+    assert len(run.scalar("counts/points")) == 4 and len(run.scalar("trl/logged/clip_ratio/high_mean")) == 4
+    from rerun.chunk import RrdReader
+
+    labels = [
+        text
+        for chunk in RrdReader(str(tmp_path / "run" / "run.rrd")).stream()
+        if chunk.entity_path.lstrip("/") == "plane/label"
+        for row in chunk.to_record_batch().column("Points2D:labels").to_pylist()
+        for text in row or []
+    ]
+    assert labels and all("rank 0's tokens of 2 processes" in text for text in labels), labels[:2]

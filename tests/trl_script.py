@@ -3,10 +3,10 @@ trainer with the default sink and ends in one of the ways a script ends.
 
     python tests/trl_script.py RUN_DIR HOW STEP
 
-``HOW`` is ``kill`` (SIGKILL itself when optimizer step ``STEP`` ends: no goodbye at all) or
-``raise`` (an exception out of ``train()`` at that step: interpreter exit closes the recording).
-Before training it prints the recording process's pid; at each step's end, TRL's logged clip
-ratios of that step as one JSON line.
+``HOW`` is ``kill`` (SIGKILL itself when optimizer step ``STEP`` ends: no goodbye at all),
+``raise`` (an exception out of ``train()`` at that step: interpreter exit closes the recording)
+or ``end`` (``STEP`` steps, to the end: under ``torch.distributed.run``, one process per rank).
+At each step's end it prints TRL's logged clip ratios of that step as one JSON line.
 """
 
 from __future__ import annotations
@@ -33,19 +33,27 @@ class Stop(TrainerCallback):  # type: ignore[misc]
             print(json.dumps({"step": state.global_step, **{k: v for k, v in logs.items() if "clip" in k}}), flush=True)
 
     def on_step_end(self, args: Any, state: Any, control: Any, **kwargs: Any) -> None:
-        if state.global_step == self.step:
+        if state.global_step == self.step and self.how != "end":
             if self.how == "kill":
                 os.kill(os.getpid(), signal.SIGKILL)
             raise RuntimeError(f"the script's own error at step {self.step}")
 
 
 def main(run_dir: Path, how: str, step: int) -> None:
-    trainer = toy.trainer(run_dir.parent / "trainer", num_iterations=3, max_steps=step + 4)
+    rank = os.environ.get("RANK", "0")
+    steps = step if how == "end" else step + 4
+    trainer = toy.trainer(run_dir.parent / f"trainer-{rank}", num_iterations=3, max_steps=steps)
     hook = plane_trl.watch(trainer, run_dir)
-    assert hook is not None
-    print(json.dumps({"recording_pid": hook.sink._process.pid}), flush=True)
+    assert (hook is not None) == trainer.accelerator.is_main_process, "rank 0 records, the others run untouched"
     trainer.add_callback(Stop(how, step))
     trainer.train()
+    if how == "end" and "RANK" in os.environ:
+        # torch 2.13's gloo process group aborts a rank in its C++ exit handlers ("terminate called
+        # without an active exception") in about 1 run in 6 on 2 CPU processes, with or without
+        # ppg-viz: end each rank here, its recording closed already at training's end.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
 
 if __name__ == "__main__":

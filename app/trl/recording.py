@@ -125,6 +125,8 @@ class TrlRecording:
         """The current generation's completions seen: reward and length, by completion number."""
         self._said_on_policy = False
         """The on-policy case goes to run/events once (the plane's label says it on every snapshot)."""
+        self._said_rank_zero = False
+        """So does a multi-process run's: its points are rank 0's tokens."""
         self._started = time.monotonic()
         self.closed = False
 
@@ -142,6 +144,9 @@ class TrlRecording:
         if snapshot.on_policy and not self._said_on_policy:  # why, and how to get off it: once, in run/events
             self._said_on_policy = True
             self._event(snapshot, "on_policy", snapshot.message)
+        if snapshot.world_size > 1 and not self._said_rank_zero:
+            self._said_rank_zero = True
+            self._event(snapshot, "rank_zero", rank_zero_words(snapshot.world_size))
         self.recorder.on_iteration(self._record(snapshot))
 
     def _record(self, snapshot: TokenSnapshot) -> IterationRecord:
@@ -238,12 +243,24 @@ ON_POLICY_NOTE = "on-policy: d = 0 on every token, the clip cannot act"
 
 
 def plane_note(snapshot: TokenSnapshot) -> str:
-    """What the plane's label adds to the snapshot's name: that it is on-policy, or how much of it is drawn."""
+    """What the plane's label adds to the snapshot's name: that it is on-policy, or how much of it is
+    drawn; and, in a multi-process run, that its points are rank 0's."""
+    parts = []
     if snapshot.on_policy:
-        return ON_POLICY_NOTE
-    if snapshot.subsampled:
-        return f"{snapshot.advantages.size:,} of {snapshot.total_points:,} tokens drawn (an even subsample)"
-    return ""
+        parts.append(ON_POLICY_NOTE)
+    elif snapshot.subsampled:
+        parts.append(f"{snapshot.advantages.size:,} of {snapshot.total_points:,} tokens drawn (an even subsample)")
+    if snapshot.world_size > 1:
+        parts.append(f"rank 0's tokens of {snapshot.world_size} processes")
+    return "; ".join(parts)
+
+
+def rank_zero_words(world_size: int) -> str:
+    """What a multi-process run's events say once: whose tokens the plane draws, and what the counts are over."""
+    return (
+        f"rank 0's tokens of {world_size} processes: the points, counts and entropies are rank 0's micro-batches; "
+        "TRL's logged clip ratios are reduced over every rank"
+    )
 
 
 def whole_counts(snapshot: TokenSnapshot) -> PlaneCounts:

@@ -383,3 +383,16 @@ def assert_curve_spans(
     start, end = curve_reach(image, panel, colour)
     drawn = curve_spans(panel, colour, starts_by=starts_by)(image)
     assert drawn, f"{what}: drawn from {start:.0%} to {end:.0%} of its panel's width"
+
+
+def rrd_rows(rrd: Path, entity: str, column: str) -> list[list[Any]]:
+    """Each logged row of ``entity``'s ``column`` (``Points2D:labels``, ``Points2D:class_ids``) in
+    the file, in order: the values of that row (an empty list for a row without them)."""
+    from rerun.chunk import RrdReader
+
+    return [
+        row or []
+        for chunk in RrdReader(str(rrd)).stream()
+        if chunk.entity_path.lstrip("/") == entity and column in chunk.to_record_batch().schema.names
+        for row in chunk.to_record_batch().column(column).to_pylist()
+    ]

@@ -30,6 +30,8 @@ from ppg_core.plane import PointClass
 from ppg_viz import trl as plane_trl
 from ppg_viz.trl import toy
 
+from .conftest import rrd_rows
+
 NUM_GENERATIONS = toy.NUM_GENERATIONS
 count_a = toy.count_a
 
@@ -449,7 +451,8 @@ def test_watch_writes_a_run_folder_whose_clip_counts_are_trls_logged_ones(record
     assert {"config.json", "progress.csv", "run.rrd"} <= {path.name for path in run_dir.iterdir()}
     run = read_run(run_dir / "run.rrd")
     points, upper, lower, region = (
-        run.scalar(path)["value"].to_numpy() for path in ("counts/points", "counts/clip_upper", "counts/clip_lower", "counts/clip_region")
+        run.scalar(path)["value"].to_numpy()
+        for path in ("counts/points", "counts/clip_upper", "counts/clip_lower", "counts/clip_region")
     )
     logged = [entry for _, entry in sorted(logged_by_step(trainer).items())]
     assert len(points) == len(logged) == 6, "one snapshot per _compute_loss call, one per optimizer step here"
@@ -462,7 +465,9 @@ def test_watch_writes_a_run_folder_whose_clip_counts_are_trls_logged_ones(record
     classes = np.concatenate(run.points.sort_values("update")["class_id"].to_numpy())
     assert np.count_nonzero(classes == PointClass.Q1_CLIPPED) == upper.sum()
     assert np.count_nonzero(classes == PointClass.Q3_CLIPPED) == lower.sum()
-    assert {"token", "position", "reward", "group", "completion"} <= {name.split(":")[-1] for name in recorded_point_facts(run_dir / "run.rrd")}
+    assert {"token", "position", "reward", "group", "completion"} <= {
+        name.split(":")[-1] for name in recorded_point_facts(run_dir / "run.rrd")
+    }
     progress = (run_dir / "progress.csv").read_text().splitlines()
     assert progress[0].startswith("epoch,completions,reward_mean") and len(progress) == 1 + 2, "two generation batches"
     assert '"source": "trl"' in (run_dir / "config.json").read_text()
@@ -478,14 +483,37 @@ def test_an_on_policy_run_says_so_on_the_plane_and_in_its_events(tmp_path: Path)
     assert all(np.all(d == 0) for d in run.points["log_ratio"]), "pi_old is pi_theta: every d is 0"
     events = (tmp_path / "run" / "events.jsonl").read_text()
     assert '"kind": "on_policy"' in events and "on-policy" in events
-    from rerun.chunk import RrdReader
-
-    texts = [
-        text
-        for chunk in RrdReader(str(tmp_path / "run" / "run.rrd")).stream()
-        if chunk.entity_path.lstrip("/") == "plane/label"
-        for texts_of_row in chunk.to_record_batch().column("Points2D:labels").to_pylist()
-        for text in texts_of_row or []
-    ]
+    texts = [text for row in rrd_rows(tmp_path / "run" / "run.rrd", "plane/label", "Points2D:labels") for text in row]
     assert texts and all("on-policy" in text and "the clip cannot act" in text for text in texts), texts[:2]
     assert "num_iterations > 1" in events, "the events say how to get off-policy steps"
+
+
+def test_the_completions_view_draws_each_completions_tokens_in_their_class(
+    dapo_run: tuple[Any, list[plane_trl.TokenSnapshot]], recorded_run: tuple[Any, Path]
+) -> None:
+    from ppg_viz.trl.token_map import LINE_TOKENS, MAX_COMPLETIONS, token_map
+
+    _, snapshots = dapo_run
+    for snapshot in snapshots:
+        drawn = token_map(snapshot)
+        assert drawn is not None
+        completions = np.unique(snapshot.completion_index)[:MAX_COMPLETIONS]
+        keep = np.isin(snapshot.completion_index, completions)
+        assert len(drawn.headers) == len(completions) and len(drawn.class_ids) == int(keep.sum())
+        assert np.array_equal(drawn.class_ids, snapshot.class_ids[keep]), "each token in its plane class"
+        assert np.array_equal(drawn.texts, snapshot.token_text[keep])
+        assert np.array_equal(drawn.centers[:, 0], snapshot.position_in_completion[keep] % LINE_TOKENS + 0.5)
+        assert all(f"#{c} " in header for c, header in zip(completions, drawn.headers, strict=True))
+    # The recording: one completions map per snapshot, its classes the plane's.
+    _, run_dir = recorded_run
+    maps = [np.asarray(row) for row in rrd_rows(run_dir / "run.rrd", "completions/tokens", "Points2D:class_ids")]
+    assert len(maps) == 6 and all(len(classes) > 0 for classes in maps)
+    clipped = sum(int(np.isin(classes, [PointClass.Q1_CLIPPED, PointClass.Q3_CLIPPED]).sum()) for classes in maps)
+    assert clipped > 0, "the clipped tokens are drawn in their completions"
+
+
+def test_the_completions_view_says_why_it_is_empty_at_sequence_level(tmp_path: Path) -> None:
+    from ppg_viz.trl.token_map import token_map
+
+    _, snapshots = watched_run(tmp_path, importance_sampling_level="sequence", max_steps=2)
+    assert snapshots and all(token_map(snapshot) is None for snapshot in snapshots)

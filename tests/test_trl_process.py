@@ -27,6 +27,8 @@ from ppg_viz import trl as plane_trl
 from ppg_viz.rerun.rrd import read_run
 from ppg_viz.trl import toy
 
+from .conftest import rrd_rows
+
 SCRIPT = Path(__file__).with_name("trl_script.py")
 
 
@@ -137,13 +139,5 @@ def test_two_processes_record_rank_zeros_tokens_and_say_so(tmp_path: Path) -> No
     assert '"kind": "rank_zero"' in events and "reduced over every rank" in events
     run = read_run(tmp_path / "run" / "run.rrd")
     assert len(run.scalar("counts/points")) == 4 and len(run.scalar("trl/logged/clip_ratio/high_mean")) == 4
-    from rerun.chunk import RrdReader
-
-    labels = [
-        text
-        for chunk in RrdReader(str(tmp_path / "run" / "run.rrd")).stream()
-        if chunk.entity_path.lstrip("/") == "plane/label"
-        for row in chunk.to_record_batch().column("Points2D:labels").to_pylist()
-        for text in row or []
-    ]
+    labels = [text for row in rrd_rows(tmp_path / "run" / "run.rrd", "plane/label", "Points2D:labels") for text in row]
     assert labels and all("rank 0's tokens of 2 processes" in text for text in labels), labels[:2]

@@ -41,6 +41,13 @@ SMALL_PANELS: dict[str, float] = {"entropy": 1.1, "return": 1.0, "robot": 0.9}
 """The small row's panels, left to right, and their shares of its width."""
 
 
+TOKEN_LINE = 16
+"""Tokens per line in an LLM trainer's completions view (``ppg_viz.trl.token_map``): a longer
+completion wraps, as text does, so the view's width is fixed."""
+TOKEN_VIEW_BOUNDS = ((-0.5, TOKEN_LINE + 0.5), (-0.5, 24.0))
+"""That view's x and y range: a line of tokens across, the first completions down (+y is down)."""
+
+
 def plane_bounds() -> rrb.VisualBounds2D:
     """What a plane view shows: the drawn axes and clip regions, a margin around them and room
     above for the label, d magnified for display. The bounds are in the view's own frame, where
@@ -113,7 +120,9 @@ TOKEN_EPOCH_PANELS = (
 """An LLM trainer's per-generation-batch tabs."""
 
 
-def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, points: SnapshotPoints = "iteration") -> rrb.Blueprint:
+def blueprint(
+    *, timeline: str = "update", active_plane_tab: int = 0, points: SnapshotPoints = "iteration"
+) -> rrb.Blueprint:
     """The layout: the plane big on the left, curves and the robot on the right.
 
     The plane has two tabs. "snapshot" shows the snapshot at the time cursor: play the
@@ -125,7 +134,8 @@ def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, points: Sn
     minibatch loop (``loss``, ``rollout``: :mod:`ppg_viz.api`) names its counts for what they
     are beside SB3's clip fraction and adds the first-step health check; an LLM trainer's
     tokens (``tokens``: :mod:`ppg_viz.trl`) add TRL's clip region and the entropy of each class's
-    tokens, and draw the reward per generation batch where a robot would be.
+    tokens, draw the reward per generation batch where a robot would be, and give the plane a
+    third tab: the snapshot's completions token by token, coloured by class.
     """
     library_run, tokens = points in ("loss", "rollout"), points == "tokens"
     # The views' origin is "/" so that the flip-and-magnify transform logged at "plane" is
@@ -134,7 +144,7 @@ def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, points: Sn
     snapshot = rrb.Spatial2DView(
         origin="/",
         contents="/plane/**",
-        name="plane: snapshot at the cursor",
+        name="plane at the cursor" if tokens else "plane: snapshot at the cursor",
         background=(255, 255, 255, 255),
         visual_bounds=bounds,
     )
@@ -144,12 +154,21 @@ def blueprint(*, timeline: str = "update", active_plane_tab: int = 0, points: Sn
     whole_epoch = rrb.Spatial2DView(
         origin="/",
         contents=["/plane/points", "/plane/axes/**"],
-        name="whole epoch (epoch timeline)",
+        name="whole batch (epoch)" if tokens else "whole epoch (epoch timeline)",
         background=(255, 255, 255, 255),
         visual_bounds=bounds,
         time_ranges=[this_epoch],
     )
-    plane = rrb.Tabs(snapshot, whole_epoch, active_tab=active_plane_tab)
+    # An LLM trainer's third tab: its completions token by token, coloured by class (ppg_viz.trl.token_map).
+    # Three tabs share the plane's width: their names are short enough to fit at 1280 px.
+    (left, right), (top, bottom) = TOKEN_VIEW_BOUNDS
+    completions = rrb.Spatial2DView(
+        origin="/completions",
+        name="tokens by class",
+        background=(255, 255, 255, 255),
+        visual_bounds=rrb.VisualBounds2D(x_range=[left, right], y_range=[top, bottom]),
+    )
+    plane = rrb.Tabs(snapshot, whole_epoch, *([completions] if tokens else []), active_tab=active_plane_tab)
     counts = curves(
         "counts as the plane; black: |r-1| > eps (SB3's clip_fraction x N); grey: other rule's clips"
         if library_run

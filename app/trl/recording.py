@@ -46,8 +46,10 @@ from ppg_core.run_files import RunFiles, RunFolderError
 from ppg_core.settings import Settings
 
 from ..rerun.recorder import PlaneBudget, RerunRecorder
+from ..rerun.snapshots import set_snapshot_time
 from .rule import TrlClipRule
 from .snapshot import TokenSnapshot, TrlRunFacts
+from .token_map import log_not_kept, log_token_map, log_token_map_frame
 
 CLASS_PATHS = {class_id: name.lower().replace(" ", "_") for class_id, name in PointClass.NAMES.items()}
 """``entropy/<class>``'s names: ``q1``, ``q1_clipped``, ..., ``on_axis``."""
@@ -118,6 +120,8 @@ class TrlRecording:
                 versions=dict(facts.versions), settings=self.settings,
             )
         )  # fmt: skip
+        if self.recorder.recording is not None:
+            log_token_map_frame(self.recorder.recording)
         self.update = 0
         self.completions = 0
         self._batch: list[TokenSnapshot] = []
@@ -147,7 +151,26 @@ class TrlRecording:
         if snapshot.world_size > 1 and not self._said_rank_zero:
             self._said_rank_zero = True
             self._event(snapshot, "rank_zero", rank_zero_words(snapshot.world_size))
-        self.recorder.on_iteration(self._record(snapshot))
+        record = self._record(snapshot)
+        self.recorder.on_iteration(record)
+        self._token_map(snapshot, record)
+
+    def _token_map(self, snapshot: TokenSnapshot, record: IterationRecord) -> None:
+        """The snapshot's completions token by token (:mod:`.token_map`), for the batches whose clouds are kept."""
+        stream = self.recorder.recording
+        if stream is None:
+            return
+        schedule = self.recorder.budget.epochs
+        kept = schedule.keeps(snapshot.generation)
+        if not kept and len(self._batch) > 1:
+            return  # said at the batch's first snapshot
+        set_snapshot_time(
+            stream, update=record.update, epoch=record.epoch, iteration=record.iteration, env_steps=record.env_steps
+        )
+        if kept:
+            log_token_map(stream, snapshot)
+        else:
+            log_not_kept(stream, snapshot.generation, schedule)
 
     def _record(self, snapshot: TokenSnapshot) -> IterationRecord:
         advantages = torch.tensor(snapshot.advantages, dtype=torch.float32)

@@ -181,3 +181,10 @@ class KeepSchedule:
 
     def keeps(self, epoch: int) -> bool:
         return epoch < self.first_epochs or epoch % self.every_epochs == 0
+
+    def describe(self) -> str:
+        """The kept epochs in words: ``"0-2, every 50th"``, ``"0, every 2nd"``, ``"every 10th"``."""
+        every = self.every_epochs
+        suffix = "th" if every % 100 in (11, 12, 13) else {1: "st", 2: "nd", 3: "rd"}.get(every % 10, "th")
+        first = "" if self.first_epochs <= 0 else "0, " if self.first_epochs == 1 else f"0-{self.first_epochs - 1}, "
+        return f"{first}every {every}{suffix}"

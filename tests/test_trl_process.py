@@ -141,3 +141,21 @@ def test_two_processes_record_rank_zeros_tokens_and_say_so(tmp_path: Path) -> No
     assert len(run.scalar("counts/points")) == 4 and len(run.scalar("trl/logged/clip_ratio/high_mean")) == 4
     labels = [text for row in rrd_rows(tmp_path / "run" / "run.rrd", "plane/label", "Points2D:labels") for text in row]
     assert labels and all("rank 0's tokens of 2 processes" in text for text in labels), labels[:2]
+
+
+def test_plane_epochs_choose_the_generation_batches_whose_clouds_and_tokens_are_kept(tmp_path: Path) -> None:
+    from ppg_core.settings import KeepSchedule
+
+    trainer = toy.trainer(tmp_path / "trainer", num_iterations=2, max_steps=8)  # 4 generation batches
+    assert (
+        plane_trl.watch(trainer, tmp_path / "run", plane_epochs=KeepSchedule(first_epochs=1, every_epochs=2))
+        is not None
+    )
+    trainer.train()
+    rrd = tmp_path / "run" / "run.rrd"
+    run = read_run(rrd)
+    assert sorted(set(run.points["epoch"])) == [0, 2], "clouds of batches 0 and 2 only"
+    maps = rrd_rows(rrd, "completions/tokens", "Points2D:class_ids")
+    assert len([row for row in maps if row]) == 4, "a token map for each of the 2 snapshots of batches 0 and 2"
+    notes = [text for row in rrd_rows(rrd, "completions/note", "Points2D:labels") for text in row]
+    assert notes == [f"generation {g}: run.rrd keeps the tokens of batches 0, every 2nd" for g in (1, 3)]

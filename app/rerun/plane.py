@@ -82,10 +82,9 @@ def last_kept_epoch(epoch: int, kept: KeepSchedule) -> int:
 
 def kept_elsewhere_label(epoch: int, kept: KeepSchedule) -> str:
     """The replayed plane's label at an epoch whose cloud run.rrd does not keep: whose points it draws."""
-    first = "0" if kept.first_epochs <= 1 else f"0-{kept.first_epochs - 1}"
     return (
         f"epoch {epoch}: run.rrd keeps no cloud of it\n"
-        f"the points are epoch {last_kept_epoch(epoch, kept)}'s (kept: {first}, every {kept.every_epochs}th)"
+        f"the points are epoch {last_kept_epoch(epoch, kept)}'s (kept: {kept.describe()})"
     )
 
 

@@ -44,6 +44,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+from ppg_core.settings import KeepSchedule
+
 from .capture import tokenizer_of
 from .hook import _METHODS, TESTED_TRL, PlaneWatchError, TrlWatch, _facts, _rule, _signature_problem, say
 from .rule import (
@@ -74,6 +76,7 @@ def watch(
     *,
     max_points: int = DEFAULT_MAX_POINTS,
     sink: Sink | None = None,
+    plane_epochs: KeepSchedule | None = None,
 ) -> TrlWatch | None:
     """Record TRL's GRPOTrainer (or RLOOTrainer) in the advantage-policy plane: one line before ``train()``.
 
@@ -89,6 +92,9 @@ def watch(
             10^4..10^5 keeps a live view responsive; a step of 10^6 tokens is then subsampled.
         sink: receives each snapshot, on the training thread (keep it quick); default
             :func:`recording_sink`, which records in a process of its own (:mod:`.process`).
+        plane_epochs: which generation batches keep their point clouds and token maps in run.rrd
+            (``KeepSchedule(first_epochs, every_epochs)``; every scalar is always kept); None: the
+            first 3 and every 50th, as ``ppg-viz train``'s default.
 
     Returns:
         The hook (``active`` while it records), or None where nothing could be wrapped; then one
@@ -136,7 +142,7 @@ def watch(
     if not accelerator.is_main_process:
         return None  # rank 0 records; the other ranks run untouched
     rule = _rule(trainer, kind)
-    facts = _facts(trainer, kind, rule, max_points)
+    facts = _facts(trainer, kind, rule, max_points, plane_epochs)
     if sink is None:
         from .process import recording_sink
 

@@ -20,6 +20,8 @@ from typing import Any, Final, Literal
 import numpy as np
 import torch
 
+from ppg_core.settings import KeepSchedule
+
 from .capture import (
     ROW_STRIDE,
     Generation,
@@ -335,7 +337,13 @@ def _rule(trainer: Any, kind: Literal["grpo", "rloo"]) -> TrlClipRule:
     )
 
 
-def _facts(trainer: Any, kind: Literal["grpo", "rloo"], rule: TrlClipRule, max_points: int) -> TrlRunFacts:
+def _facts(
+    trainer: Any,
+    kind: Literal["grpo", "rloo"],
+    rule: TrlClipRule,
+    max_points: int,
+    plane_epochs: KeepSchedule | None = None,
+) -> TrlRunFacts:
     """What a recording says about the run, read once: the versions and the config fields that shape the plane."""
     from importlib.metadata import PackageNotFoundError, version
 
@@ -374,5 +382,6 @@ def _facts(trainer: Any, kind: Literal["grpo", "rloo"], rule: TrlClipRule, max_p
     )
     library = "trl.GRPOTrainer" if kind == "grpo" else "trl.RLOOTrainer"
     return TrlRunFacts(
-        library=library, versions=versions, rule=rule, config=config, seed=int(args.seed), max_points=max_points
-    )
+        library=library, versions=versions, rule=rule, config=config, seed=int(args.seed), max_points=max_points,
+        plane_epochs=plane_epochs,
+    )  # fmt: skip

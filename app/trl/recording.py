@@ -87,10 +87,18 @@ def run_contract(facts: TrlRunFacts) -> tuple[Producer, Settings, dict[str, Any]
         "lower_line": settings.lower,
         "delta_line": facts.rule.delta_line,
         "max_points": facts.max_points,
+        "plane_epochs": dataclasses.asdict(plane_budget(facts).epochs),
         "seed": facts.seed,
         **facts.config,
     }
     return producer, settings, config
+
+
+def plane_budget(facts: TrlRunFacts) -> PlaneBudget:
+    """Which generation batches keep their clouds (``watch(plane_epochs=...)``), and the points a snapshot keeps."""
+    if facts.plane_epochs is None:
+        return PlaneBudget(max_points=facts.max_points)
+    return PlaneBudget(epochs=facts.plane_epochs, max_points=facts.max_points)
 
 
 def create_run_folder(out: Path, facts: TrlRunFacts) -> None:
@@ -111,9 +119,7 @@ class TrlRecording:
         self.rule = facts.rule
         self.files = RunFiles(out, TOKEN_TABLE)
         # Many short generation batches: their epoch scalars flushed at most every 2 s, as columns.
-        self.recorder = RerunRecorder(
-            out / "run.rrd", budget=PlaneBudget(max_points=facts.max_points), epoch_flush_secs=2.0
-        )
+        self.recorder = RerunRecorder(out / "run.rrd", budget=plane_budget(facts), epoch_flush_secs=2.0)
         self.recorder.on_run_start(
             RunInfo(
                 config=config, producer=self.producer, env_id=facts.library, start_epoch=0, run_dir=str(out),

@@ -13,6 +13,8 @@ from typing import Any, Final
 
 import numpy as np
 
+from ppg_core.settings import KeepSchedule
+
 from .rule import ClipCounts, Level, TrlClipRule
 
 DEFAULT_MAX_POINTS: Final = 20_000
@@ -122,3 +124,6 @@ class TrlRunFacts:
     """GRPOConfig's fields that shape the plane (num_iterations, steps_per_generation, ...)."""
     seed: int
     max_points: int
+    plane_epochs: KeepSchedule | None = None
+    """Which generation batches keep their clouds and token maps in run.rrd; None: the recorder's
+    default (the first 3, every 50th)."""

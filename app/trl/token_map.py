@@ -123,8 +123,7 @@ def log_not_kept(stream: Stream, generation: int, schedule: KeepSchedule) -> Non
     """At a generation batch whose tokens the recording does not keep: the view says so, not the last kept map."""
     _say(
         stream,
-        f"generation {generation}: run.rrd keeps the tokens of batches 0-{schedule.first_epochs - 1} "
-        f"and every {schedule.every_epochs}th",
+        f"generation {generation}: run.rrd keeps the tokens of batches {schedule.describe()}",
     )
 
 

@@ -159,3 +159,26 @@ def test_plane_epochs_choose_the_generation_batches_whose_clouds_and_tokens_are_
     assert len([row for row in maps if row]) == 4, "a token map for each of the 2 snapshots of batches 0 and 2"
     notes = [text for row in rrd_rows(rrd, "completions/note", "Points2D:labels") for text in row]
     assert notes == [f"generation {g}: run.rrd keeps the tokens of batches 0, every 2nd" for g in (1, 3)]
+
+
+def test_a_stalled_recording_costs_the_script_at_most_its_close_time_and_finishes_later(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import signal
+
+    from ppg_viz.trl import process
+
+    monkeypatch.setattr(process, "CLOSE_SECS", 2.0)
+    trainer = toy.trainer(tmp_path / "trainer", num_iterations=2, max_steps=2)
+    hook = plane_trl.watch(trainer, tmp_path / "run")
+    assert hook is not None
+    recording = hook.sink._process
+    os.kill(recording.pid, signal.SIGSTOP)  # stalled (swapped out, a stuck disk): it reads nothing
+    try:
+        trainer.train()  # training's end waits 2 s for it, says so and goes on
+    finally:
+        os.kill(recording.pid, signal.SIGCONT)
+    lines = [line for line in capfd.readouterr().err.splitlines() if line.startswith("ppg-viz:")]
+    assert len(lines) == 1 and "still writing after 2 s" in lines[0] and "finishes on its own" in lines[0], lines
+    assert recording.wait(timeout=120) == 0
+    assert len(clip_counts(tmp_path / "run")) == 2, "everything handed over is recorded once it goes on"

@@ -32,6 +32,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import IO, Any, Final
 
@@ -128,9 +129,12 @@ class RecordingProcess:
         self.closed = True
         closed(self)
         self._queue.put(None)
-        self._feeder.join()
+        deadline = time.monotonic() + CLOSE_SECS
+        self._feeder.join(timeout=CLOSE_SECS)  # a recording side that stopped reading must not hang the script
         try:
-            code = self._process.wait(timeout=CLOSE_SECS)
+            if self._feeder.is_alive():
+                raise subprocess.TimeoutExpired(self._process.args, CLOSE_SECS)
+            code = self._process.wait(timeout=max(deadline - time.monotonic(), 0.0))
         except subprocess.TimeoutExpired:
             say(
                 f"the recording of {self.run_dir} is still writing after {CLOSE_SECS:.0f} s; "
@@ -156,11 +160,12 @@ def main() -> None:
     from ..rerun.live import quiet_rerun_logs
 
     quiet_rerun_logs()  # before rerun loads
-    from .recording import TrlRecording
-
-    texts = TokenTexts(pickle.loads(tokenizer_bytes) if tokenizer_bytes is not None else None)
+    recording: Any = None
     try:
-        recording: TrlRecording | None = TrlRecording(Path(out), facts)
+        from .recording import TrlRecording
+
+        texts = TokenTexts(pickle.loads(tokenizer_bytes) if tokenizer_bytes is not None else None)
+        recording = TrlRecording(Path(out), facts)
     except Exception as error:
         say(f"recording stopped: {error}; training goes on, {out} keeps what came before")
         recording = None

@@ -395,7 +395,7 @@ def test_a_million_tokens_keep_the_budget() -> None:
     rule = plane_trl.TrlClipRule(loss_type="dapo", epsilon_low=0.2, epsilon_high=0.28)
     facts = plane_trl.TrlRunFacts("trl.GRPOTrainer", {}, rule, {}, 0, 10_000)
     snapshots: list[plane_trl.TokenSnapshot] = []
-    hook = plane_trl.TrlWatch(trainer, sink=snapshots.append, max_points=10_000, kind="grpo", facts=facts)
+    hook = plane_trl.TrlWatch(trainer, sink=snapshots.append, facts=facts)
     hook._wrapped = {"stand-in": None}  # active
     completion_ids = torch.randint(0, len(toy.WORDS), (rows, width), generator=generator)
     mask = (torch.arange(width) < torch.randint(1, width + 1, (rows, 1), generator=generator)).long()

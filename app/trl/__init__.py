@@ -147,7 +147,7 @@ def watch(
         from .process import recording_sink
 
         sink = recording_sink(Path(out), facts, tokenizer_of(trainer))
-    hook = TrlWatch(trainer, sink=sink, max_points=max_points, kind=kind, facts=facts)
+    hook = TrlWatch(trainer, sink=sink, facts=facts)
     hook.wrap()
 
     class _CloseAtTrainEnd(TrainerCallback):  # type: ignore[misc]

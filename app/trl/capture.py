@@ -41,7 +41,7 @@ from .rule import (
     token_log_ratio,
     trl_masked_means,
 )
-from .snapshot import ON_POLICY_MESSAGE, RLOO_ON_POLICY_MESSAGE, ROW_KEY, TokenSnapshot
+from .snapshot import ON_POLICY_MESSAGE, RLOO_ON_POLICY_MESSAGE, ROW_KEY, TokenSnapshot, TrlRunFacts
 
 
 @dataclass(frozen=True)
@@ -303,9 +303,6 @@ class LossCall:
     points: HostPoints | LossTensors
     generation: Generation | None
     """The generation batch the first row comes from (:func:`finish` checks that every row does)."""
-    kind: Literal["grpo", "rloo"]
-    rule: TrlClipRule
-    max_points: int
     rloo_on_policy: bool
     step: int
     """The optimizer step the micro-batch's gradient goes into (``state.global_step + 1``)."""
@@ -319,14 +316,15 @@ class LossCall:
     """TRL's own metric values appended by the same ``_compute_loss`` call."""
 
 
-def finish(call: LossCall, texts: TokenTexts) -> TokenSnapshot:
-    """The snapshot of one loss call: :func:`host_points` where the call carries host tensors, then
-    :func:`snapshot_of` with its rows' generation facts (the same values wherever it runs)."""
+def finish(call: LossCall, facts: TrlRunFacts, texts: TokenTexts) -> TokenSnapshot:
+    """The snapshot of one loss call of the run ``facts`` describes (its trainer kind, rule and
+    budget): :func:`host_points` where the call carries host tensors, then :func:`snapshot_of` with
+    its rows' generation facts (the same values wherever it runs)."""
     if isinstance(call.points, HostPoints):
         host = call.points
     else:
         host = host_points(
-            call.points.as_torch(), kind=call.kind, rule=call.rule, max_points=call.max_points,
+            call.points.as_torch(), kind=facts.kind, rule=facts.rule, max_points=facts.max_points,
             rloo_on_policy=call.rloo_on_policy,
         )  # fmt: skip
     keys = host.row_keys
@@ -334,21 +332,30 @@ def finish(call: LossCall, texts: TokenTexts) -> TokenSnapshot:
     generation = call.generation
     if len(keys) and (generation is None or np.any(generation_index != generation.index)):
         raise PlaneWatchError("the inputs' rows come from a generation batch the hook did not see")
-    return snapshot_of(call, host, generation=generation if len(keys) else None, local_rows=local_rows, texts=texts)
+    return snapshot_of(
+        call, facts, host, generation=generation if len(keys) else None, local_rows=local_rows, texts=texts
+    )
 
 
 def snapshot_of(
-    call: LossCall, host: HostPoints, *, generation: Generation | None, local_rows: np.ndarray, texts: TokenTexts
+    call: LossCall,
+    facts: TrlRunFacts,
+    host: HostPoints,
+    *,
+    generation: Generation | None,
+    local_rows: np.ndarray,
+    texts: TokenTexts,
 ) -> TokenSnapshot:
     """The snapshot a sink gets, from :func:`host_points`'s arrays and the rows' generation facts.
 
     Args:
-        call: the loss call (its step, micro-step, iteration, rule, TRL's logged values).
+        call: the loss call (its step, micro-step, iteration, TRL's logged values).
+        facts: the run's (its trainer kind and rule).
         generation: the generation batch the rows come from (checked by :func:`finish`); None for no rows.
         local_rows: ``[K]`` each point's row in that batch.
         texts: the run's token texts, grown across snapshots.
     """
-    arrays, level, per_class, rule = host.arrays, host.level, host.per_class, call.rule
+    arrays, level, per_class, rule = host.arrays, host.level, host.per_class, facts.rule
     kept = arrays.shape[1]
     token_ids = arrays[5].astype(np.int64)
     if level == "token":
@@ -377,7 +384,7 @@ def snapshot_of(
         level=level,
         rule=rule,
         on_policy=host.on_policy,
-        message=_message(call.kind, host.on_policy, host.total, kept, level, call.world_size),
+        message=_message(facts.kind, host.on_policy, host.total, kept, level, call.world_size),
         rank=call.rank,
         world_size=call.world_size,
         total_points=host.total,

@@ -64,11 +64,9 @@ _SIGNATURES: Final = {
 class TrlWatch:
     """The hook on one trainer (:func:`~ppg_viz.trl.watch` makes it). ``active`` while it records."""
 
-    def __init__(
-        self, trainer: Any, *, sink: Sink, max_points: int, kind: Literal["grpo", "rloo"], facts: TrlRunFacts
-    ) -> None:
-        self.trainer, self.sink, self.max_points, self.kind, self.facts = trainer, sink, max_points, kind, facts
-        self.rule = facts.rule
+    def __init__(self, trainer: Any, *, sink: Sink, facts: TrlRunFacts) -> None:
+        self.trainer, self.sink, self.facts = trainer, sink, facts
+        self.kind, self.rule, self.max_points = facts.kind, facts.rule, facts.max_points
         self.stopped_because: str | None = None
         self.snapshots = 0
         self.busy_secs = 0.0
@@ -263,9 +261,6 @@ class TrlWatch:
         call = LossCall(
             points=points,
             generation=self._generations.get(int(keys[0]) // ROW_STRIDE) if len(keys) else None,
-            kind=self.kind,
-            rule=self.rule,
-            max_points=self.max_points,
             rloo_on_policy=rloo_on_policy,
             step=int(trainer.state.global_step) + 1,
             micro_step=int(getattr(trainer, "_step", 0)),
@@ -280,7 +275,7 @@ class TrlWatch:
         if callable(take_call):  # the sink finishes the call where it records (the default sink's process)
             take_call(call)
         else:
-            self.sink(finish(call, self._texts))
+            self.sink(finish(call, self.facts, self._texts))
 
     def _iteration(self) -> int:
         """Which of ``num_iterations`` passes over the generation batch this micro-step is (GRPO's mu)."""

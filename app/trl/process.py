@@ -72,6 +72,7 @@ class RecordingProcess:
 
         create_run_folder(out, facts)
         self.run_dir = out
+        self._facts = facts
         self.closed = False
         try:
             tokenizer_bytes: bytes | None = pickle.dumps(tokenizer, protocol=pickle.HIGHEST_PROTOCOL)
@@ -95,7 +96,7 @@ class RecordingProcess:
 
     def take_call(self, call: LossCall) -> None:
         """One loss call, finished on the recording side (here when the tokenizer did not pickle)."""
-        self._put(call if self._texts is None else finish(call, self._texts))
+        self._put(call if self._texts is None else finish(call, self._facts, self._texts))
 
     def __call__(self, snapshot: TokenSnapshot) -> None:
         """A finished snapshot (a sink's ordinary call)."""
@@ -173,7 +174,7 @@ def main() -> None:
         if recording is None:
             continue  # said already: read on, so that the training side's writes never block
         try:
-            recording.take(item if isinstance(item, TokenSnapshot) else finish(item, texts))
+            recording.take(item if isinstance(item, TokenSnapshot) else finish(item, facts, texts))
         except Exception as error:
             say(f"recording stopped: {error}; training goes on, {out} keeps what came before")
             with contextlib.suppress(Exception):

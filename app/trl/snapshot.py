@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any, Final, Literal
 
 import numpy as np
 
@@ -127,3 +127,8 @@ class TrlRunFacts:
     plane_epochs: KeepSchedule | None = None
     """Which generation batches keep their clouds and token maps in run.rrd; None: the recorder's
     default (the first 3, every 50th)."""
+
+    @property
+    def kind(self) -> Literal["grpo", "rloo"]:
+        """Which trainer's loss the calls come from."""
+        return "rloo" if self.library == "trl.RLOOTrainer" else "grpo"
